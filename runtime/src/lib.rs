@@ -1,0 +1,24 @@
+//! `sam-runtime`: the SAM image matcher (Structured Attention-based image Matcher, from
+//! "Are Semi-Dense Detector-Free Methods Good at Matching Local Features?").
+//!
+//! ```text
+//! cargo run --release -p sam-runtime --bin sam -- spec check model-spec/specs/sam.toml
+//! ```
+//!
+//! # Design pillars
+//! - **One source of truth.** A TOML spec (`sam-spec`) defines the graph; its weight schema
+//!   names every tensor. Weights files, the candle reference graph and the generated
+//!   kernels all read it.
+//! - **Structure is enforced, not hoped for.** Structured layers store and compute only the
+//!   blocks their masks keep, so the positional half of a token never reads visual features.
+//! - **Bad input is an error, never a panic.** Specs, weights (every problem at once),
+//!   images and queries are checked with typed errors.
+//! - **The reference is the oracle.** The candle graph (`reference`, feature `reference`)
+//!   is the independent computation the engine is tested against.
+
+pub mod pipeline;
+#[cfg(feature = "reference")]
+pub mod reference;
+pub mod weights;
+
+pub use sam_spec as spec;

@@ -1,0 +1,199 @@
+//! The CNNs: backbone (ResNet-style stages) and the refinement CNN with its FPN.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+use sam_spec::{Cnn as CnnSpec, Stage};
+
+const BN_EPS: f64 = 1e-5;
+
+/// conv (no bias) → BatchNorm with running statistics. ReLU is the caller's.
+#[derive(Debug, Clone)]
+pub struct ConvBn {
+    weight: Tensor,
+    scale: Tensor,
+    shift: Tensor,
+    stride: usize,
+    padding: usize,
+}
+
+impl ConvBn {
+    pub fn new(vb: VarBuilder, conv: &str, bn: &str, cin: usize, cout: usize, k: usize, stride: usize) -> Result<Self> {
+        let weight = vb.pp(conv).get((cout, cin, k, k), "weight")?;
+        let bn = vb.pp(bn);
+        let gamma = bn.get(cout, "weight")?;
+        let beta = bn.get(cout, "bias")?;
+        let mean = bn.get(cout, "running_mean")?;
+        let var = bn.get(cout, "running_var")?;
+        // Inference BatchNorm is an affine map per channel: y = x * scale + shift.
+        let scale = (gamma / (var + BN_EPS)?.sqrt()?)?;
+        let shift = (beta - (&mean * &scale)?)?;
+        let c = (1, cout, 1, 1);
+        Ok(Self { weight, scale: scale.reshape(c)?, shift: shift.reshape(c)?, stride, padding: k / 2 })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+        y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
+    }
+}
+
+/// ResNet basic block: conv3x3(stride)-BN-ReLU-conv3x3-BN, plus shortcut, then ReLU.
+#[derive(Debug, Clone)]
+pub struct BasicBlock {
+    conv1: ConvBn,
+    conv2: ConvBn,
+    downsample: Option<ConvBn>,
+    relu: bool,
+}
+
+impl BasicBlock {
+    pub fn new(vb: VarBuilder, cin: usize, cout: usize, stride: usize, relu: bool) -> Result<Self> {
+        let conv1 = ConvBn::new(vb.clone(), "conv1", "bn1", cin, cout, 3, stride)?;
+        let conv2 = ConvBn::new(vb.clone(), "conv2", "bn2", cout, cout, 3, 1)?;
+        let downsample = if stride != 1 || cin != cout {
+            Some(ConvBn::new(vb.pp("downsample"), "conv", "bn", cin, cout, 1, stride)?)
+        } else {
+            None
+        };
+        Ok(Self { conv1, conv2, downsample, relu })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv1.forward(x)?.relu()?;
+        let y = self.conv2.forward(&y)?;
+        let short = match &self.downsample {
+            Some(d) => d.forward(x)?,
+            None => x.clone(),
+        };
+        let y = (y + short)?;
+        if self.relu {
+            y.relu()
+        } else {
+            Ok(y)
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Layer {
+    Conv { conv: ConvBn, relu: bool },
+    Residual(Vec<BasicBlock>),
+}
+
+/// A CNN built from a spec's stage list; `forward` returns every stage's output (the FPN's
+/// taps), the last one being the features.
+#[derive(Debug, Clone)]
+pub struct Cnn {
+    layers: Vec<Layer>,
+}
+
+impl Cnn {
+    pub fn new(vb: VarBuilder, spec: &CnnSpec, cin: usize) -> Result<Self> {
+        let vb = vb.pp("stages");
+        let n = spec.stages.len();
+        let mut c = cin;
+        let mut layers = Vec::with_capacity(n);
+        for (s, stage) in spec.stages.iter().enumerate() {
+            let last = s + 1 == n;
+            let vs = vb.pp(s);
+            layers.push(match *stage {
+                Stage::Conv { channels, kernel, stride } => Layer::Conv {
+                    conv: ConvBn::new(vs, "conv", "bn", c, channels, kernel, stride)?,
+                    relu: !last || spec.last_relu,
+                },
+                Stage::Residual { channels, blocks, stride } => {
+                    let vbl = vs.pp("blocks");
+                    let mut v = Vec::with_capacity(blocks);
+                    for b in 0..blocks {
+                        let (bin, bstride) = if b == 0 { (c, stride) } else { (channels, 1) };
+                        let relu = !(last && b + 1 == blocks) || spec.last_relu;
+                        v.push(BasicBlock::new(vbl.pp(b), bin, channels, bstride, relu)?);
+                    }
+                    Layer::Residual(v)
+                }
+            });
+            c = stage.channels();
+        }
+        Ok(Self { layers })
+    }
+
+    /// Every stage's output, in order.
+    pub fn forward_taps(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        let mut taps = Vec::with_capacity(self.layers.len());
+        let mut x = x.clone();
+        for layer in &self.layers {
+            x = match layer {
+                Layer::Conv { conv, relu } => {
+                    let y = conv.forward(&x)?;
+                    if *relu {
+                        y.relu()?
+                    } else {
+                        y
+                    }
+                }
+                Layer::Residual(blocks) => {
+                    let mut y = x;
+                    for b in blocks {
+                        y = b.forward(&y)?;
+                    }
+                    y
+                }
+            };
+            taps.push(x.clone());
+        }
+        Ok(taps)
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut taps = self.forward_taps(x)?;
+        Ok(taps.pop().expect("validated spec has stages"))
+    }
+}
+
+/// FPN over every tap: 1×1 lateral convs (with bias), a top-down pass that upsamples
+/// (nearest, ×2 per halving) and adds, then nearest upsampling to full resolution if the
+/// finest tap is coarser than the image.
+#[derive(Debug, Clone)]
+pub struct Fpn {
+    laterals: Vec<candle_nn::Conv2d>,
+}
+
+impl Fpn {
+    pub fn new(vb: VarBuilder, spec: &CnnSpec, channels: usize) -> Result<Self> {
+        let vb = vb.pp("lateral");
+        let laterals = spec
+            .stages
+            .iter()
+            .enumerate()
+            .map(|(i, st)| {
+                let v = vb.pp(i);
+                let w = v.get((channels, st.channels(), 1, 1), "weight")?;
+                let b = v.get(channels, "bias")?;
+                Ok(candle_nn::Conv2d::new(w, Some(b), Default::default()))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { laterals })
+    }
+
+    /// `taps` from [`Cnn::forward_taps`]; returns `[1, channels, height, width]`.
+    pub fn forward(&self, taps: &[Tensor], height: usize, width: usize) -> Result<Tensor> {
+        let mut p: Option<Tensor> = None;
+        for (tap, lat) in taps.iter().zip(&self.laterals).rev() {
+            let l = lat.forward(tap)?;
+            p = Some(match p {
+                None => l,
+                Some(p) => {
+                    let (_, _, h, w) = l.dims4()?;
+                    let p = if p.dims4()?.2 != h { p.upsample_nearest2d(h, w)? } else { p };
+                    (p + l)?
+                }
+            });
+        }
+        let p = p.expect("validated spec has stages");
+        if p.dims4()?.2 != height {
+            p.upsample_nearest2d(height, width)
+        } else {
+            Ok(p)
+        }
+    }
+}

@@ -1,0 +1,46 @@
+//! The candle reference graph of a spec: the oracle for the generated engine and the model
+//! that training differentiates. Built from a `VarBuilder` whose names are the weight
+//! schema's (`vb.pp("latent").pp("self").pp(3)`).
+
+mod attention;
+mod cnn;
+mod model;
+mod structured;
+
+pub use attention::AttentionBlock;
+pub use cnn::{BasicBlock, Cnn, ConvBn, Fpn};
+pub use model::{
+    cell_centre, Coefficients, Encoded, LatentStack, Outputs, PositionalEncoding, Refiner, Sam, StackOutput,
+};
+pub use structured::{Mlp, Norm, StructuredLinear};
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::weights::Weights;
+
+/// Checked weights as candle tensors.
+pub fn tensors(weights: &Weights, device: &Device) -> Result<HashMap<String, Tensor>> {
+    weights
+        .tensors
+        .iter()
+        .map(|(n, (shape, data))| Ok((n.clone(), Tensor::from_slice(data, shape.as_slice(), device)?)))
+        .collect()
+}
+
+/// A `VarBuilder` over checked weights.
+pub fn var_builder(weights: &Weights, device: &Device) -> Result<VarBuilder<'static>> {
+    Ok(VarBuilder::from_tensors(tensors(weights, device)?, DType::F32, device))
+}
+
+/// Candle tensors back into a `Weights` (for saving trained weights).
+pub fn to_weights(tensors: &HashMap<String, Tensor>) -> Result<Weights> {
+    let mut out = std::collections::BTreeMap::new();
+    for (n, t) in tensors {
+        let t = t.to_dtype(DType::F32)?;
+        out.insert(n.clone(), (t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?));
+    }
+    Ok(Weights { tensors: out })
+}
