@@ -66,3 +66,24 @@ fn weights_of_another_spec_and_garbage_are_rejected() {
     let missing = Weights::load(&tiny, "/nonexistent/w.safetensors").unwrap_err().to_string();
     assert!(missing.contains("/nonexistent/w.safetensors"), "{missing}");
 }
+
+#[test]
+fn a_tensor_of_the_wrong_dtype_is_named() {
+    let spec = common::tiny_spec(128);
+    let w = weights::init(&spec, 1);
+    let mut raw: Vec<(String, Vec<usize>, safetensors::Dtype, Vec<u8>)> = w
+        .tensors
+        .iter()
+        .map(|(n, (s, d))| (n.clone(), s.clone(), safetensors::Dtype::F32, d.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .collect();
+    let e = raw.iter_mut().find(|t| t.0 == "latent.latents").unwrap();
+    e.2 = safetensors::Dtype::F16;
+    e.3.truncate(e.3.len() / 2);
+    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
+        .iter()
+        .map(|(n, s, dt, d)| (n.clone(), safetensors::tensor::TensorView::new(*dt, s.clone(), d).unwrap()))
+        .collect();
+    let bytes = safetensors::serialize(views, None).unwrap();
+    let msg = Weights::from_bytes(&spec, &bytes).unwrap_err().to_string();
+    assert!(msg.contains("`latent.latents` is f16, expected f32"), "{msg}");
+}
