@@ -1,0 +1,122 @@
+//! Packed GEMM on top of the microkernels: `C (+)= A · B` with A row-major and B packed in
+//! panels of NR columns (weights once at load, activations into arena buffers).
+
+use super::micro::MicroFn;
+use super::Isa;
+
+/// The microkernel of one ISA and its tile.
+#[derive(Clone, Copy)]
+pub struct Gemm {
+    pub isa: Isa,
+    pub mr: usize,
+    pub nr: usize,
+    pub kernel: MicroFn,
+}
+
+impl std::fmt::Debug for Gemm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Gemm({:?}, {}x{})", self.isa, self.mr, self.nr)
+    }
+}
+
+/// K block: a packed panel block of KC × NR floats stays in L1/L2 while MR-row tiles stream.
+const KC: usize = 256;
+/// M block: MC rows of A (MC × KC floats) stay in L2 across the panels.
+const MC: usize = 96;
+
+/// A packed B: `panels` panels of `k × nr` floats, columns past `n` zero.
+#[derive(Debug, Clone, Copy)]
+pub struct Panels<'a> {
+    pub data: &'a [f32],
+    pub k: usize,
+    pub n: usize,
+    pub nr: usize,
+}
+
+/// Floats a packed `k × n` matrix takes with panels of `nr`.
+pub fn packed_len(k: usize, n: usize, nr: usize) -> usize {
+    n.div_ceil(nr) * k * nr
+}
+
+/// Pack row-major `b[k × n]` (stride `ldb`) into `dst`.
+pub fn pack_b(dst: &mut [f32], b: &[f32], k: usize, n: usize, ldb: usize, nr: usize) {
+    for p in 0..n.div_ceil(nr) {
+        let panel = &mut dst[p * k * nr..(p + 1) * k * nr];
+        let cols = nr.min(n - p * nr);
+        for kk in 0..k {
+            let row = &mut panel[kk * nr..(kk + 1) * nr];
+            row[..cols].copy_from_slice(&b[kk * ldb + p * nr..kk * ldb + p * nr + cols]);
+            row[cols..].fill(0.0);
+        }
+    }
+}
+
+/// Pack `Bᵀ` given row-major `w[n × k]` (stride `ldw`), e.g. a PyTorch `Linear` weight for
+/// `y = x wᵀ`, or keys for `q kᵀ`.
+pub fn pack_b_transposed(dst: &mut [f32], w: &[f32], k: usize, n: usize, ldw: usize, nr: usize) {
+    for p in 0..n.div_ceil(nr) {
+        let panel = &mut dst[p * k * nr..(p + 1) * k * nr];
+        let cols = nr.min(n - p * nr);
+        for kk in 0..k {
+            let row = &mut panel[kk * nr..(kk + 1) * nr];
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if j < cols { w[(p * nr + j) * ldw + kk] } else { 0.0 };
+            }
+        }
+    }
+}
+
+impl Gemm {
+    /// `c[m × n] (+)= a[m × k] · b`, `b` packed with this kernel's `nr`. Single-threaded: the
+    /// callers split rows across threads, so results do not depend on the thread count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(&self, m: usize, a: &[f32], lda: usize, b: Panels, c: &mut [f32], ldc: usize, acc: bool) {
+        let (k, n, nr) = (b.k, b.n, self.nr);
+        assert_eq!(b.nr, nr, "panels packed for another kernel");
+        if m == 0 || n == 0 {
+            return;
+        }
+        assert!(a.len() >= (m - 1) * lda + k && c.len() >= (m - 1) * ldc + n, "gemm operands too short");
+        assert!(b.data.len() >= packed_len(k, n, nr));
+        if k == 0 {
+            if !acc {
+                for r in 0..m {
+                    c[r * ldc..r * ldc + n].fill(0.0);
+                }
+            }
+            return;
+        }
+        let panels = n.div_ceil(nr);
+        for m0 in (0..m).step_by(MC) {
+            let m1 = (m0 + MC).min(m);
+            for k0 in (0..k).step_by(KC) {
+                let kc = KC.min(k - k0);
+                let accumulate = acc || k0 > 0;
+                for p in 0..panels {
+                    let cols = nr.min(n - p * nr);
+                    let panel = &b.data[p * k * nr + k0 * nr..];
+                    let mut r = m0;
+                    while r < m1 {
+                        let rows = self.mr.min(m1 - r);
+                        // SAFETY: the asserts above bound every row, column and panel read
+                        // and written; the kernel matches the CPU (chosen by `Isa::detect`).
+                        unsafe {
+                            (self.kernel)(
+                                kc,
+                                a.as_ptr().add(r * lda + k0),
+                                lda,
+                                panel.as_ptr(),
+                                c.as_mut_ptr().add(r * ldc + p * nr),
+                                ldc,
+                                rows,
+                                cols,
+                                accumulate,
+                            );
+                        }
+                        r += rows;
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,140 @@
+//! GEMM microkernels, one per ISA: `C[rows × cols] (+)= A[rows × k] · P[k × NR]`, with A
+//! row-major (stride `lda`) and P one packed panel of B (`NR` columns per k, zero-padded).
+//! The scalar kernel is the oracle; the SIMD ones use FMA, so they agree with it within a
+//! tolerance (the reduction order along k is the same, the rounding is not).
+
+/// `(k, a, lda, panel, c, ldc, rows, cols, accumulate)`.
+pub type MicroFn = unsafe fn(usize, *const f32, usize, *const f32, *mut f32, usize, usize, usize, bool);
+
+/// Scalar tile: NR = 16, MR = 4.
+pub mod scalar {
+    pub const MR: usize = 4;
+    pub const NR: usize = 16;
+
+    /// # Safety
+    /// `a` holds `rows` rows of `k` values at stride `lda`, `p` holds `k * NR` values, and
+    /// `c` holds `rows` rows of `cols` values at stride `ldc`.
+    pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        let mut t = [[0f32; NR]; MR];
+        for kk in 0..k {
+            let b = p.add(kk * NR);
+            for (r, row) in t.iter_mut().enumerate().take(rows) {
+                let av = *a.add(r * lda + kk);
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v += av * *b.add(j);
+                }
+            }
+        }
+        for (r, row) in t.iter().enumerate().take(rows) {
+            let cr = c.add(r * ldc);
+            for (j, &v) in row.iter().enumerate().take(cols) {
+                *cr.add(j) = if acc { *cr.add(j) + v } else { v };
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub mod avx2 {
+    use core::arch::x86_64::*;
+
+    pub const MR: usize = 6;
+    pub const NR: usize = 16;
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const R: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+        let mut t = [[_mm256_setzero_ps(); 2]; R];
+        for kk in 0..k {
+            let b0 = _mm256_loadu_ps(p.add(kk * NR));
+            let b1 = _mm256_loadu_ps(p.add(kk * NR + 8));
+            for (r, row) in t.iter_mut().enumerate() {
+                let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+                row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+            }
+        }
+        for (r, row) in t.iter().enumerate() {
+            let cr = c.add(r * ldc);
+            if cols == NR {
+                let (mut v0, mut v1) = (row[0], row[1]);
+                if acc {
+                    v0 = _mm256_add_ps(v0, _mm256_loadu_ps(cr));
+                    v1 = _mm256_add_ps(v1, _mm256_loadu_ps(cr.add(8)));
+                }
+                _mm256_storeu_ps(cr, v0);
+                _mm256_storeu_ps(cr.add(8), v1);
+            } else {
+                let mut buf = [0f32; NR];
+                _mm256_storeu_ps(buf.as_mut_ptr(), row[0]);
+                _mm256_storeu_ps(buf.as_mut_ptr().add(8), row[1]);
+                for (j, &v) in buf.iter().enumerate().take(cols) {
+                    *cr.add(j) = if acc { *cr.add(j) + v } else { v };
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// As [`super::scalar::kernel`]; the CPU has AVX2 and FMA.
+    pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        match rows {
+            6 => tile::<6>(k, a, lda, p, c, ldc, cols, acc),
+            5 => tile::<5>(k, a, lda, p, c, ldc, cols, acc),
+            4 => tile::<4>(k, a, lda, p, c, ldc, cols, acc),
+            3 => tile::<3>(k, a, lda, p, c, ldc, cols, acc),
+            2 => tile::<2>(k, a, lda, p, c, ldc, cols, acc),
+            1 => tile::<1>(k, a, lda, p, c, ldc, cols, acc),
+            _ => {}
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub mod avx512 {
+    use core::arch::x86_64::*;
+
+    pub const MR: usize = 8;
+    pub const NR: usize = 32;
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const R: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+        let mut t = [[_mm512_setzero_ps(); 2]; R];
+        for kk in 0..k {
+            let b0 = _mm512_loadu_ps(p.add(kk * NR));
+            let b1 = _mm512_loadu_ps(p.add(kk * NR + 16));
+            for (r, row) in t.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*a.add(r * lda + kk));
+                row[0] = _mm512_fmadd_ps(av, b0, row[0]);
+                row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+            }
+        }
+        let m0: __mmask16 = if cols >= 16 { 0xffff } else { ((1u32 << cols) - 1) as u16 };
+        let m1: __mmask16 = if cols >= 32 { 0xffff } else if cols > 16 { ((1u32 << (cols - 16)) - 1) as u16 } else { 0 };
+        for (r, row) in t.iter().enumerate() {
+            let cr = c.add(r * ldc);
+            let (mut v0, mut v1) = (row[0], row[1]);
+            if acc {
+                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, cr));
+                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, cr.add(16)));
+            }
+            _mm512_mask_storeu_ps(cr, m0, v0);
+            _mm512_mask_storeu_ps(cr.add(16), m1, v1);
+        }
+    }
+
+    /// # Safety
+    /// As [`super::scalar::kernel`]; the CPU has AVX-512F.
+    pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        match rows {
+            8 => tile::<8>(k, a, lda, p, c, ldc, cols, acc),
+            7 => tile::<7>(k, a, lda, p, c, ldc, cols, acc),
+            6 => tile::<6>(k, a, lda, p, c, ldc, cols, acc),
+            5 => tile::<5>(k, a, lda, p, c, ldc, cols, acc),
+            4 => tile::<4>(k, a, lda, p, c, ldc, cols, acc),
+            3 => tile::<3>(k, a, lda, p, c, ldc, cols, acc),
+            2 => tile::<2>(k, a, lda, p, c, ldc, cols, acc),
+            1 => tile::<1>(k, a, lda, p, c, ldc, cols, acc),
+            _ => {}
+        }
+    }
+}

@@ -1,0 +1,96 @@
+//! Compute kernels. Each op has a portable scalar path (the oracle) and AVX2+FMA and
+//! AVX-512 paths; the instruction set is chosen once, when an engine is built, as a table
+//! of function pointers ([`Kernels`]), never in the hot path. Names say op, dtype and ISA.
+
+pub mod elementwise;
+pub mod gemm;
+pub mod micro;
+pub mod peak;
+
+pub use gemm::{pack_b, pack_b_transposed, packed_len, Gemm, Panels};
+
+/// An instruction set the kernels are compiled for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Isa {
+    Scalar,
+    Avx2,
+    Avx512,
+}
+
+impl Isa {
+    /// The best instruction set this CPU runs.
+    pub fn detect() -> Isa {
+        *Isa::available().last().unwrap_or(&Isa::Scalar)
+    }
+
+    /// Every instruction set this CPU runs, scalar first.
+    pub fn available() -> Vec<Isa> {
+        let mut v = vec![Isa::Scalar];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                v.push(Isa::Avx2);
+            }
+            if is_x86_feature_detected!("avx512f") {
+                v.push(Isa::Avx512);
+            }
+        }
+        v
+    }
+
+    pub fn suffix(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// The kernel table of this ISA; `None` when the CPU lacks it.
+    pub fn kernels(self) -> Option<Kernels> {
+        if !Isa::available().contains(&self) {
+            return None;
+        }
+        use elementwise as e;
+        Some(match self {
+            Isa::Scalar => Kernels {
+                isa: self,
+                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel },
+                exp_sub_sum: e::exp_sub_sum_f32__scalar,
+                gelu: e::gelu_f32__scalar,
+                layer_norm: e::layer_norm_f32__scalar,
+            },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => Kernels {
+                isa: self,
+                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel },
+                exp_sub_sum: e::exp_sub_sum_f32__avx2,
+                gelu: e::gelu_f32__avx2,
+                layer_norm: e::layer_norm_f32__avx2,
+            },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => Kernels {
+                isa: self,
+                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel },
+                exp_sub_sum: e::exp_sub_sum_f32__avx512,
+                gelu: e::gelu_f32__avx512,
+                layer_norm: e::layer_norm_f32__avx512,
+            },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => return None,
+        })
+    }
+}
+
+/// The function table of one ISA.
+#[derive(Debug, Clone, Copy)]
+pub struct Kernels {
+    pub isa: Isa,
+    pub gemm: Gemm,
+    /// `x[i] = exp(x[i] - max)`, returns the sum.
+    pub exp_sub_sum: fn(&mut [f32], f32) -> f32,
+    /// GELU (tanh approximation) in place.
+    pub gelu: fn(&mut [f32]),
+    /// LayerNorm of one vector in place: `(x - mean) / sqrt(var + eps) * w + b`.
+    pub layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
+}

@@ -1,0 +1,120 @@
+//! Kernels against plain references: GEMM on a curated list of edge shapes (1×N, tails,
+//! sizes not divisible by the tiles, K past one K block) for every ISA this CPU runs, and
+//! the elementwise SIMD paths bit-exact against the scalar oracle.
+
+use proptest::prelude::*;
+use sam_runtime::kernels::{pack_b, pack_b_transposed, packed_len, Isa, Panels};
+use sam_runtime::weights::SplitMix;
+
+fn random(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = SplitMix::new(seed);
+    (0..n).map(|_| r.normal() as f32).collect()
+}
+
+fn reference(m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
+    let mut c = vec![0f64; m * n];
+    for i in 0..m {
+        for kk in 0..k {
+            for j in 0..n {
+                c[i * n + j] += a[i * k + kk] as f64 * b[kk * n + j] as f64;
+            }
+        }
+    }
+    c
+}
+
+fn check_gemm(isa: Isa, m: usize, n: usize, k: usize, seed: u64) {
+    let kern = isa.kernels().unwrap();
+    let g = kern.gemm;
+    let a = random(m * k, seed);
+    let b = random(k * n, seed + 1);
+    let mut packed = vec![f32::NAN; packed_len(k, n, g.nr)];
+    pack_b(&mut packed, &b, k, n, n, g.nr);
+    // Bᵀ packing gives the same panels.
+    let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
+    let mut packed_t = vec![f32::NAN; packed.len()];
+    pack_b_transposed(&mut packed_t, &bt, k, n, k, g.nr);
+    assert_eq!(packed, packed_t);
+    let panels = Panels { data: &packed, k, n, nr: g.nr };
+    // Output with a wider stride; the padding must stay untouched.
+    let ldc = n + 3;
+    let mut c = vec![7.0f32; m * ldc];
+    g.run(m, &a, k, panels, &mut c, ldc, false);
+    let want = reference(m, n, k, &a, &b);
+    let tol = 1e-5 * (k as f64).sqrt().max(1.0) * 4.0;
+    for i in 0..m {
+        for j in 0..n {
+            let (got, w) = (c[i * ldc + j] as f64, want[i * n + j]);
+            assert!((got - w).abs() <= tol * (1.0 + w.abs()), "{isa:?} {m}x{n}x{k} at ({i},{j}): {got} vs {w}");
+        }
+        assert!(c[i * ldc + n..i * ldc + ldc].iter().all(|&v| v == 7.0), "{isa:?} wrote past n");
+    }
+    // Accumulate adds onto C.
+    g.run(m, &a, k, panels, &mut c, ldc, true);
+    for i in 0..m {
+        for j in 0..n {
+            let (got, w) = (c[i * ldc + j] as f64, 2.0 * want[i * n + j]);
+            assert!((got - w).abs() <= 2.0 * tol * (1.0 + w.abs()), "{isa:?} accumulate {m}x{n}x{k}");
+        }
+    }
+}
+
+#[test]
+fn gemm_edge_shapes_on_every_isa() {
+    let shapes = [
+        (1, 1, 1), (1, 33, 7), (7, 1, 5), (8, 32, 32), (9, 33, 17), (13, 16, 1), (6, 16, 300),
+        (97, 65, 257), (100, 31, 513), (1, 1024, 256), (200, 256, 128), (5, 0, 3), (0, 5, 3), (3, 5, 0),
+    ];
+    for isa in Isa::available() {
+        for (i, &(m, n, k)) in shapes.iter().enumerate() {
+            check_gemm(isa, m, n, k, i as u64);
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+    #[test]
+    fn gemm_random_shapes(m in 1usize..70, n in 1usize..90, k in 1usize..300, seed in any::<u64>()) {
+        for isa in Isa::available() {
+            check_gemm(isa, m, n, k, seed);
+        }
+    }
+
+    #[test]
+    fn elementwise_simd_paths_are_bit_exact(n in 1usize..300, seed in any::<u64>()) {
+        let x: Vec<f32> = random(n, seed).iter().map(|v| v * 4.0).collect();
+        let w = random(n, seed + 1);
+        let b = random(n, seed + 2);
+        let oracle = Isa::Scalar.kernels().unwrap();
+        for isa in Isa::available() {
+            let k = isa.kernels().unwrap();
+            let (mut a1, mut a2) = (x.clone(), x.clone());
+            let s1 = (oracle.exp_sub_sum)(&mut a1, 1.5);
+            let s2 = (k.exp_sub_sum)(&mut a2, 1.5);
+            prop_assert_eq!(s1.to_bits(), s2.to_bits());
+            prop_assert_eq!(&a1, &a2);
+            let (mut g1, mut g2) = (x.clone(), x.clone());
+            (oracle.gelu)(&mut g1);
+            (k.gelu)(&mut g2);
+            prop_assert_eq!(&g1, &g2);
+            let (mut l1, mut l2) = (x.clone(), x.clone());
+            (oracle.layer_norm)(&mut l1, &w, &b, 1e-5);
+            (k.layer_norm)(&mut l2, &w, &b, 1e-5);
+            prop_assert_eq!(&l1, &l2);
+        }
+    }
+
+    #[test]
+    fn exp_and_gelu_match_libm(x in -87.0f32..88.0) {
+        let oracle = Isa::Scalar.kernels().unwrap();
+        let mut v = [x];
+        (oracle.exp_sub_sum)(&mut v, 0.0);
+        prop_assert!(((v[0] as f64 - (x as f64).exp()) / (x as f64).exp()).abs() < 5e-7, "exp({}) = {}", x, v[0]);
+        let mut g = [x / 8.0];
+        (oracle.gelu)(&mut g);
+        let xd = (x / 8.0) as f64;
+        let want = 0.5 * xd * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
+        prop_assert!((g[0] as f64 - want).abs() < 2e-6 * (1.0 + want.abs()), "gelu({}) = {} vs {}", xd, g[0], want);
+    }
+}
