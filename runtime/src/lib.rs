@@ -16,6 +16,7 @@
 //! - **The reference is the oracle.** The candle graph (`reference`, feature `reference`)
 //!   is the independent computation the engine is tested against.
 
+pub mod engine;
 pub mod kernels;
 pub mod pipeline;
 #[cfg(feature = "reference")]

@@ -35,7 +35,7 @@ fn check_gemm(isa: Isa, m: usize, n: usize, k: usize, seed: u64) {
     let mut packed_t = vec![f32::NAN; packed.len()];
     pack_b_transposed(&mut packed_t, &bt, k, n, k, g.nr);
     assert_eq!(packed, packed_t);
-    let panels = Panels { data: &packed, k, n, nr: g.nr };
+    let panels = Panels::new(&packed, k, n, g.nr);
     // Output with a wider stride; the padding must stay untouched.
     let ldc = n + 3;
     let mut c = vec![7.0f32; m * ldc];

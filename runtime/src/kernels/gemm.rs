@@ -24,13 +24,32 @@ const KC: usize = 256;
 /// M block: MC rows of A (MC × KC floats) stay in L2 across the panels.
 const MC: usize = 96;
 
-/// A packed B: `panels` panels of `k × nr` floats, columns past `n` zero.
+/// A packed B: panels of `k × nr` floats, `stride` floats apart, columns past `n` zero.
+/// A stride larger than `k × nr` views a row range (keys `k0..k0+k`) of a taller packing.
 #[derive(Debug, Clone, Copy)]
 pub struct Panels<'a> {
     pub data: &'a [f32],
     pub k: usize,
     pub n: usize,
     pub nr: usize,
+    pub stride: usize,
+}
+
+impl<'a> Panels<'a> {
+    pub fn new(data: &'a [f32], k: usize, n: usize, nr: usize) -> Self {
+        Panels { data, k, n, nr, stride: k * nr }
+    }
+
+    /// Rows `k0..k0 + k` of these panels.
+    pub fn rows(&self, k0: usize, k: usize) -> Panels<'a> {
+        Panels { data: &self.data[k0 * self.nr..], k, n: self.n, nr: self.nr, stride: self.stride }
+    }
+
+    /// Columns `n0..n0 + n` (`n0` a multiple of `nr`).
+    pub fn cols(&self, n0: usize, n: usize) -> Panels<'a> {
+        debug_assert_eq!(n0 % self.nr, 0);
+        Panels { data: &self.data[(n0 / self.nr) * self.stride..], k: self.k, n, nr: self.nr, stride: self.stride }
+    }
 }
 
 /// Floats a packed `k × n` matrix takes with panels of `nr`.
@@ -77,7 +96,7 @@ impl Gemm {
             return;
         }
         assert!(a.len() >= (m - 1) * lda + k && c.len() >= (m - 1) * ldc + n, "gemm operands too short");
-        assert!(b.data.len() >= packed_len(k, n, nr));
+        assert!(b.stride >= k * nr && b.data.len() >= (n.div_ceil(nr) - 1) * b.stride + k * nr, "panels too short");
         if k == 0 {
             if !acc {
                 for r in 0..m {
@@ -94,7 +113,7 @@ impl Gemm {
                 let accumulate = acc || k0 > 0;
                 for p in 0..panels {
                     let cols = nr.min(n - p * nr);
-                    let panel = &b.data[p * k * nr + k0 * nr..];
+                    let panel = &b.data[p * b.stride + k0 * nr..];
                     let mut r = m0;
                     while r < m1 {
                         let rows = self.mr.min(m1 - r);

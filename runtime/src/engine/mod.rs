@@ -1,0 +1,523 @@
+//! The engine: packed weights, a workspace planned once per input size, and the forward
+//! pass of a spec on the kernels of one ISA, without candle.
+//!
+//! Data path: an image becomes NHWC planes, the backbone gives `[T × C]` visual features
+//! (NHWC *is* token-major), the positional MLP fills the other half of the `[T × D]` tokens,
+//! the refinement CNN's FPN sums every stage's lateral into `[H·W × F]`. A target also
+//! gets its target-only projections (input-CA keys and values, output-CA queries), once.
+//! Each batch of queries then runs the latent stack, the output cross-attention, the fused
+//! correlation + argmax, and the window refinement.
+
+pub mod ops;
+pub mod pack;
+pub mod threads;
+
+use sam_spec::{Layout, Spec, TOKEN_STRIDE};
+
+use crate::kernels::{pack_b_transposed, packed_len, Isa, Kernels, Panels};
+use crate::pipeline::Prepared;
+use crate::weights::{Weights, WeightsError};
+use ops::{AttnScratch, ROWS};
+use pack::{Attention, Cnn, Layer, Model};
+use threads::{PerThread, SyncPtr, Threads};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    #[error("instruction set {0:?} is not available on this CPU")]
+    Isa(Isa),
+    #[error("cannot start threads: {0}")]
+    Threads(String),
+    #[error("input {width}x{height}x{channels} does not fit the spec: {why}")]
+    Input { width: usize, height: usize, channels: usize, why: String },
+    #[error("query ({x}, {y}) is outside the {width}x{height} network input")]
+    QueryOutside { x: usize, y: usize, width: usize, height: usize },
+    #[error("a batch has 1 to {max} queries, got {got}")]
+    BatchSize { max: usize, got: usize },
+}
+
+/// How to build an engine.
+#[derive(Debug, Clone, Default)]
+pub struct EngineOptions {
+    /// `None`: the best this CPU runs.
+    pub isa: Option<Isa>,
+    /// 0: one thread per core.
+    pub threads: usize,
+}
+
+/// A spec compiled onto one ISA's kernels with its weights packed.
+pub struct Engine {
+    spec: Spec,
+    kern: Kernels,
+    th: Threads,
+    model: Model,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Engine({}, {:?}, {:?})", self.spec.name, self.kern.isa, self.th)
+    }
+}
+
+/// One image's features: tokens, refinement features and, for a target, its projections.
+#[derive(Debug, Clone, Default)]
+pub struct EncodedImage {
+    pub width: usize,
+    pub height: usize,
+    /// `[T × D]` tokens, T = (height/4)·(width/4), row-major over the grid.
+    pub tokens: Vec<f32>,
+    /// `[height·width × F]` refinement features (empty without refinement).
+    pub refine: Vec<f32>,
+    target_ready: bool,
+    in_kp: Vec<f32>,
+    in_vp: Vec<f32>,
+    out_q: Vec<f32>,
+}
+
+impl EncodedImage {
+    pub fn grid(&self) -> (usize, usize) {
+        (self.height / TOKEN_STRIDE, self.width / TOKEN_STRIDE)
+    }
+    pub fn tokens_len(&self) -> usize {
+        let (h, w) = self.grid();
+        h * w
+    }
+}
+
+/// Buffers reused across calls; they grow to the largest input seen and then stay.
+pub struct Workspace {
+    img: Vec<f32>,
+    cnn: [Vec<f32>; 4],
+    lat: Vec<f32>,
+    pe: [Vec<f32>; 2],
+    x: Vec<f32>,
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    att: Vec<f32>,
+    tmp: Vec<f32>,
+    kp: Vec<f32>,
+    vp: Vec<f32>,
+    tq: Vec<f32>,
+    hout: Vec<f32>,
+    hp: Vec<f32>,
+    best: Vec<(usize, f32)>,
+    attn: PerThread<AttnScratch>,
+    conv: PerThread<Vec<f32>>,
+    mlp: PerThread<Vec<f32>>,
+}
+
+fn ensure(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// The matches of one batch, in query order. Capacity is reused across batches.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BatchMatches {
+    /// Argmax cell (row-major index into the target grid) and its map score.
+    pub cells: Vec<usize>,
+    pub scores: Vec<f32>,
+    /// Cell centres, network pixels (x, y).
+    pub coarse: Vec<[f32; 2]>,
+    /// Refined matches (the coarse ones without refinement), network pixels.
+    pub refined: Vec<[f32; 2]>,
+}
+
+impl BatchMatches {
+    fn clear(&mut self) {
+        self.cells.clear();
+        self.scores.clear();
+        self.coarse.clear();
+        self.refined.clear();
+    }
+}
+
+impl Engine {
+    pub fn new(spec: &Spec, weights: &Weights, opts: &EngineOptions) -> Result<Engine, EngineError> {
+        let isa = opts.isa.unwrap_or_else(Isa::detect);
+        let kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
+        let th = Threads::new(opts.threads).map_err(EngineError::Threads)?;
+        let model = Model::load(spec, weights, kern.gemm.nr);
+        Ok(Engine { spec: spec.clone(), kern, th, model })
+    }
+
+    /// From safetensors bytes (a file read, or `include_bytes!`), checked against the schema.
+    pub fn from_bytes(spec: &Spec, bytes: &[u8], opts: &EngineOptions) -> Result<Engine, EngineError> {
+        let w = Weights::from_bytes(spec, bytes)?;
+        Engine::new(spec, &w, opts)
+    }
+
+    pub fn spec(&self) -> &Spec {
+        &self.spec
+    }
+    pub fn isa(&self) -> Isa {
+        self.kern.isa
+    }
+    pub fn threads(&self) -> usize {
+        self.th.count()
+    }
+
+    pub fn workspace(&self) -> Workspace {
+        let n = self.th.count();
+        let dh = self.spec.head_dim();
+        let (d, f) = (self.spec.d_model(), self.spec.latent.mlp_hidden);
+        let mut conv = 0;
+        let mut cnns = vec![&self.model.backbone];
+        if let Some((c, _)) = &self.model.refinement {
+            cnns.push(c);
+        }
+        for cnn in cnns {
+            for l in &cnn.layers {
+                match l {
+                    Layer::Conv(c) => conv = conv.max(ops::conv_scratch(c)),
+                    Layer::Residual(bs) => {
+                        for b in bs {
+                            conv = conv.max(ops::conv_scratch(&b.conv1)).max(ops::conv_scratch(&b.conv2));
+                            if let Some(ds) = &b.downsample {
+                                conv = conv.max(ops::conv_scratch(ds));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Workspace {
+            img: vec![],
+            cnn: Default::default(),
+            lat: vec![],
+            pe: Default::default(),
+            x: vec![],
+            q: vec![],
+            k: vec![],
+            v: vec![],
+            att: vec![],
+            tmp: vec![],
+            kp: vec![],
+            vp: vec![],
+            tq: vec![],
+            hout: vec![],
+            hp: vec![],
+            best: vec![],
+            attn: PerThread::new(n, || AttnScratch::new(dh)),
+            conv: PerThread::new(n, || vec![0.0; conv]),
+            mlp: PerThread::new(n, || vec![0.0; ROWS * (f + d)]),
+        }
+    }
+
+    /// Backbone, positional encoding and refinement features of one prepared image.
+    pub fn encode(&self, img: &Prepared, ws: &mut Workspace, out: &mut EncodedImage) -> Result<(), EngineError> {
+        let s = &self.spec;
+        let (w, h, c) = (img.width, img.height, img.channels);
+        let div = s.input.divisible_by;
+        if c != s.input.color.channels() || w % div != 0 || h % div != 0 || w * h > s.input.max_pixels || w == 0 || h == 0 || img.data.len() != w * h * c {
+            return Err(EngineError::Input {
+                width: w,
+                height: h,
+                channels: c,
+                why: format!("needs {} channels, sides divisible by {div}, at most {} pixels", s.input.color.channels(), s.input.max_pixels),
+            });
+        }
+        let (k, th) = (&self.kern, &self.th);
+        out.width = w;
+        out.height = h;
+        out.target_ready = false;
+        let (gh, gw) = out.grid();
+        let t = gh * gw;
+        let d = s.d_model();
+        ensure(&mut ws.img, w * h * c);
+        for (i, px) in ws.img[..w * h * c].chunks_exact_mut(c).enumerate() {
+            for (ch, v) in px.iter_mut().enumerate() {
+                *v = img.data[ch * w * h + i];
+            }
+        }
+        // Backbone → visual half of the tokens.
+        ensure(&mut out.tokens, t * d);
+        let cv = s.visual_channels();
+        self.run_cnn(&self.model.backbone, h, w, c, ws, None);
+        {
+            let feats = &ws.cnn[0];
+            for (ti, row) in out.tokens[..t * d].chunks_exact_mut(d).enumerate() {
+                row[..cv].copy_from_slice(&feats[ti * cv..(ti + 1) * cv]);
+            }
+        }
+        // Positional encoding of the grid.
+        let [pa, pb] = &mut ws.pe;
+        let widest = self.model.positional.iter().map(|l| l.n).max().unwrap_or(2).max(2);
+        ensure(pa, t * widest);
+        ensure(pb, t * widest);
+        let (cx, cy, sc) = (w as f32 / 2.0, h as f32 / 2.0, 0.7 * w.max(h) as f32);
+        for r in 0..gh {
+            for col in 0..gw {
+                let [x, y] = crate::engine::cell_centre(r, col);
+                pa[(r * gw + col) * 2] = (x - cx) / sc;
+                pa[(r * gw + col) * 2 + 1] = (y - cy) / sc;
+            }
+        }
+        let nl = self.model.positional.len();
+        let mut width = 2;
+        for (i, l) in self.model.positional.iter().enumerate() {
+            ops::linear(k, th, l, &pa[..], width, t, &mut pb[..], l.n);
+            if i + 1 < nl {
+                for v in &mut pb[..t * l.n] {
+                    *v = v.max(0.0);
+                }
+            }
+            std::mem::swap(pa, pb);
+            width = l.n;
+        }
+        let cp = width;
+        for (ti, row) in out.tokens[..t * d].chunks_exact_mut(d).enumerate() {
+            let pe = &pa[ti * cp..(ti + 1) * cp];
+            match self.model.layout {
+                Layout::Concat => row[cv..].copy_from_slice(pe),
+                Layout::Add => row.iter_mut().zip(pe).for_each(|(a, b)| *a += b),
+            }
+        }
+        // Refinement CNN + FPN.
+        if let Some((cnn, laterals)) = &self.model.refinement {
+            let fc = s.refinement.fpn_channels;
+            ensure(&mut out.refine, w * h * fc);
+            out.refine[..w * h * fc].fill(0.0);
+            self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
+        }
+        Ok(())
+    }
+
+    /// Runs a CNN on `ws.img`; the last stage's output ends in `ws.cnn[0]`. With an FPN,
+    /// every stage's lateral is added, upsampled (nearest), into `fpn`.
+    fn run_cnn(&self, cnn: &Cnn, h: usize, w: usize, cin: usize, ws: &mut Workspace, mut fpn: Option<(&Vec<pack::Linear>, &mut Vec<f32>)>) {
+        let (k, th) = (&self.kern, &self.th);
+        // The largest activation: any stage's input or output, at the input's resolution.
+        let mut max_px_c = 0;
+        let (mut c, mut s) = (cin, 1);
+        for &(ch, st) in &cnn.taps {
+            max_px_c = max_px_c.max((h / s) * (w / s) * c.max(ch));
+            c = ch;
+            s = st;
+        }
+        for b in ws.cnn.iter_mut() {
+            ensure(b, max_px_c);
+        }
+        let Workspace { img, cnn: bufs, lat, conv: scratch, .. } = ws;
+        let [cur, t1, ds, nxt] = bufs;
+        cur[..h * w * cin].copy_from_slice(&img[..h * w * cin]);
+        let (mut ch, mut cw) = (h, w);
+        for (i, layer) in cnn.layers.iter().enumerate() {
+            match layer {
+                Layer::Conv(c) => {
+                    ops::conv(k, th, c, cur, ch, cw, nxt, None, c.relu, scratch);
+                    std::mem::swap(cur, nxt);
+                    ch /= c.stride;
+                    cw /= c.stride;
+                }
+                Layer::Residual(blocks) => {
+                    for b in blocks {
+                        let s = b.conv1.stride;
+                        ops::conv(k, th, &b.conv1, cur, ch, cw, t1, None, true, scratch);
+                        let short: &[f32] = match &b.downsample {
+                            Some(dc) => {
+                                ops::conv(k, th, dc, cur, ch, cw, ds, None, false, scratch);
+                                ds
+                            }
+                            None => cur,
+                        };
+                        ops::conv(k, th, &b.conv2, t1, ch / s, cw / s, nxt, Some(short), b.relu, scratch);
+                        std::mem::swap(cur, nxt);
+                        ch /= s;
+                        cw /= s;
+                    }
+                }
+            }
+            if let Some((laterals, out)) = fpn.as_mut() {
+                let l = &laterals[i];
+                let stride = h / ch;
+                ensure(lat, ch * cw * l.n);
+                ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n);
+                ops::add_upsampled(th, &mut out[..h * w * l.n], h, w, l.n, lat, stride);
+            }
+        }
+    }
+
+    /// Computes the target-only projections of an encoded image, once.
+    pub fn prepare_target(&self, ws: &mut Workspace, enc: &mut EncodedImage) {
+        if enc.target_ready {
+            return;
+        }
+        let (k, th) = (&self.kern, &self.th);
+        let s = &self.spec;
+        let (d, heads) = (s.d_model(), s.latent.heads);
+        let t = enc.tokens_len();
+        if let Some(a) = &self.model.input_ca {
+            ensure(&mut ws.k, t * d);
+            ensure(&mut ws.v, t * d);
+            ops::linear(k, th, &a.k, &enc.tokens, d, t, &mut ws.k, d);
+            ops::slinear(k, th, &a.v, &enc.tokens, t, &mut ws.v);
+            let (kl, vl) = ops::heads_len(k, t, d, heads);
+            ensure(&mut enc.in_kp, kl);
+            ensure(&mut enc.in_vp, vl);
+            ops::pack_heads(k, th, &ws.k, &ws.v, t, d, heads, &mut enc.in_kp, &mut enc.in_vp);
+        }
+        if let Some(a) = &self.model.output_ca {
+            ensure(&mut enc.out_q, t * d);
+            ops::linear(k, th, &a.q, &enc.tokens, d, t, &mut enc.out_q, d);
+        }
+        enc.target_ready = true;
+    }
+
+    /// Matches one batch of at most L queries `(x, y)` (network pixels of the source).
+    /// With `maps`, the `[Lq × T]` correspondence maps are written there too.
+    pub fn match_batch(
+        &self,
+        ws: &mut Workspace,
+        source: &EncodedImage,
+        target: &mut EncodedImage,
+        queries: &[[usize; 2]],
+        out: &mut BatchMatches,
+        maps: Option<&mut [f32]>,
+    ) -> Result<(), EngineError> {
+        let s = &self.spec;
+        let lq = queries.len();
+        if lq == 0 || lq > s.latent.queries {
+            return Err(EngineError::BatchSize { max: s.latent.queries, got: lq });
+        }
+        for &[x, y] in queries {
+            if x >= source.width || y >= source.height {
+                return Err(EngineError::QueryOutside { x, y, width: source.width, height: source.height });
+            }
+        }
+        self.prepare_target(ws, target);
+        let (k, th) = (&self.kern, &self.th);
+        let (d, heads, eps) = (s.d_model(), s.latent.heads, s.latent.norm_eps as f32);
+        let m = s.latent.latents;
+        let n = m + lq;
+        let t = target.tokens_len();
+        let (_, sgw) = source.grid();
+        for b in [&mut ws.x, &mut ws.q, &mut ws.k, &mut ws.v, &mut ws.att, &mut ws.tmp] {
+            ensure(b, n.max(t) * d);
+        }
+        // Latents, then the query descriptors.
+        ws.x[..m * d].copy_from_slice(&self.model.latents);
+        for (i, &[x, y]) in queries.iter().enumerate() {
+            let cell = (y / TOKEN_STRIDE) * sgw + x / TOKEN_STRIDE;
+            ws.x[(m + i) * d..(m + i + 1) * d].copy_from_slice(&source.tokens[cell * d..(cell + 1) * d]);
+        }
+        if let Some(a) = &self.model.input_ca {
+            ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d);
+            ops::attention(k, th, &ws.q, n, d, heads, &target.in_kp, &target.in_vp, t, &mut ws.att, &ws.attn);
+            self.attention_tail(a, ws, n, eps);
+        }
+        let (kl, vl) = ops::heads_len(k, n, d, heads);
+        ensure(&mut ws.kp, kl);
+        ensure(&mut ws.vp, vl);
+        for a in &self.model.self_layers {
+            ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d);
+            ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d);
+            ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v);
+            ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
+            ops::attention(k, th, &ws.q, n, d, heads, &ws.kp, &ws.vp, n, &mut ws.att, &ws.attn);
+            self.attention_tail(a, ws, n, eps);
+        }
+        // Output cross-attention: the target reads the latents.
+        ensure(&mut ws.hout, t * d);
+        match &self.model.output_ca {
+            Some(a) => {
+                ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d);
+                ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v);
+                ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
+                ensure(&mut ws.tq, t * d);
+                ops::attention(k, th, &target.out_q, t, d, heads, &ws.kp, &ws.vp, n, &mut ws.tq, &ws.attn);
+                ops::slinear(k, th, &a.o, &ws.tq, t, &mut ws.hout);
+                let hp = SyncPtr::new(&mut ws.hout);
+                th.run(t.div_ceil(ROWS), &|task, _| {
+                    let (r0, r1) = (task * ROWS, ((task + 1) * ROWS).min(t));
+                    // SAFETY: the task owns rows r0..r1.
+                    let rows = unsafe { hp.slice(r0 * d, (r1 - r0) * d) };
+                    ops::norm_rows(k, &a.norm1, rows, d, eps);
+                });
+            }
+            None => ws.hout[..t * d].copy_from_slice(&target.tokens[..t * d]),
+        }
+        // Correlation fused with the argmax.
+        let nr = k.gemm.nr;
+        ensure(&mut ws.hp, packed_len(d, t, nr));
+        {
+            let hptr = SyncPtr::new(&mut ws.hp);
+            let hout = &ws.hout;
+            let panels = t.div_ceil(nr);
+            let per = 16;
+            th.run(panels.div_ceil(per), &|task, _| {
+                let (p0, p1) = (task * per, ((task + 1) * per).min(panels));
+                let cols = (p1 * nr).min(t) - p0 * nr;
+                // SAFETY: the task owns panels p0..p1.
+                let dst = unsafe { hptr.slice(p0 * d * nr, (p1 - p0) * d * nr) };
+                pack_b_transposed(dst, &hout[p0 * nr * d..], d, cols, d, nr);
+            });
+        }
+        if ws.best.len() < lq {
+            ws.best.resize(lq, (0, 0.0));
+        }
+        let hp = Panels::new(&ws.hp, d, t, nr);
+        ops::correlate_argmax(k, th, &ws.x[m * d..], lq, d, hp, s.head.scale as f32, &mut ws.best[..lq], maps, &ws.attn);
+        out.clear();
+        let (_, tgw) = target.grid();
+        for &(cell, score) in &ws.best[..lq] {
+            out.cells.push(cell);
+            out.scores.push(score);
+            out.coarse.push(cell_centre(cell / tgw, cell % tgw));
+        }
+        if self.model.refinement.is_some() {
+            out.refined.resize(lq, [0.0; 2]);
+            ops::refine(th, &source.refine, &target.refine, source.width, target.width, target.height,
+                s.refinement.fpn_channels, s.refinement.window, queries, &out.coarse, &mut out.refined);
+        } else {
+            out.refined.extend_from_slice(&out.coarse);
+        }
+        Ok(())
+    }
+
+    /// `x = norm1(x + o(att))`, then (with an MLP) `x = norm2(x + down(gelu(up(x))))`,
+    /// fused per block of rows.
+    fn attention_tail(&self, a: &Attention, ws: &mut Workspace, n: usize, eps: f32) {
+        let (k, th) = (&self.kern, &self.th);
+        let d = self.spec.d_model();
+        ops::slinear(k, th, &a.o, &ws.att, n, &mut ws.tmp);
+        let xp = SyncPtr::new(&mut ws.x);
+        let (tmp, mlp) = (&ws.tmp, &ws.mlp);
+        let f = self.spec.latent.mlp_hidden;
+        let gelu = self.spec.latent.activation == sam_spec::Activation::Gelu;
+        th.run(n.div_ceil(ROWS), &|task, slot| {
+            let (r0, r1) = (task * ROWS, ((task + 1) * ROWS).min(n));
+            let rows = r1 - r0;
+            // SAFETY: the task owns rows r0..r1 of x and its slot's scratch.
+            let x = unsafe { xp.slice(r0 * d, rows * d) };
+            for (v, o) in x.iter_mut().zip(&tmp[r0 * d..r1 * d]) {
+                *v += o;
+            }
+            ops::norm_rows(k, &a.norm1, x, d, eps);
+            if let Some(mm) = &a.mlp {
+                let sc = unsafe { mlp.get(slot) };
+                let (hbuf, ybuf) = sc.split_at_mut(ROWS * f);
+                ops::slinear_rows(k, &mm.up, x, rows, hbuf);
+                if gelu {
+                    (k.gelu)(&mut hbuf[..rows * f]);
+                } else {
+                    hbuf[..rows * f].iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+                ops::slinear_rows(k, &mm.down, hbuf, rows, ybuf);
+                for (v, y) in x.iter_mut().zip(&ybuf[..rows * d]) {
+                    *v += y;
+                }
+                ops::norm_rows(k, &mm.norm2, x, d, eps);
+            }
+        });
+    }
+}
+
+/// Pixel position (network pixels) of token cell `(row, col)`: its centre.
+pub fn cell_centre(row: usize, col: usize) -> [f32; 2] {
+    let off = (TOKEN_STRIDE as f32 - 1.0) / 2.0;
+    [(col * TOKEN_STRIDE) as f32 + off, (row * TOKEN_STRIDE) as f32 + off]
+}

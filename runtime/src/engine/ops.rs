@@ -1,0 +1,404 @@
+//! Layer ops built from the kernels: every op splits its output into tasks of fixed size
+//! (never sized by the thread count), so results are identical for any number of threads.
+
+use super::pack::{Conv, Linear, NormW, SLinear};
+use super::threads::{PerThread, SyncPtr, Threads};
+use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Kernels, Panels};
+
+/// Rows per task for token-wise ops.
+pub const ROWS: usize = 64;
+/// Query rows per attention task and keys per tile.
+pub const BQ: usize = 64;
+pub const BK: usize = 256;
+/// Output pixels per convolution task.
+pub const PIX: usize = 64;
+
+/// `y[m × n] = x[m × k] · Wᵀ + b` (stride `ldx` / `ldy`).
+pub fn linear(kern: &Kernels, th: &Threads, lin: &Linear, x: &[f32], ldx: usize, m: usize, y: &mut [f32], ldy: usize) {
+    let yp = SyncPtr::new(y);
+    let ylen = y.len();
+    th.run(m.div_ceil(ROWS), &|t, _| {
+        let (r0, r1) = (t * ROWS, ((t + 1) * ROWS).min(m));
+        // SAFETY: task t owns rows r0..r1 of y.
+        let yt = unsafe { yp.slice(r0 * ldy, (ylen - r0 * ldy).min((r1 - r0) * ldy)) };
+        linear_rows(kern, lin, &x[r0 * ldx..], ldx, r1 - r0, yt, ldy);
+    });
+}
+
+/// Single-threaded [`linear`] on a block of rows.
+pub fn linear_rows(kern: &Kernels, lin: &Linear, x: &[f32], ldx: usize, m: usize, y: &mut [f32], ldy: usize) {
+    kern.gemm.run(m, x, ldx, lin.panels(), y, ldy, false);
+    for r in 0..m {
+        for (v, b) in y[r * ldy..r * ldy + lin.n].iter_mut().zip(&lin.bias) {
+            *v += b;
+        }
+    }
+}
+
+/// Structured linear on a block of rows: each output half from the input halves it keeps.
+pub fn slinear_rows(kern: &Kernels, s: &SLinear, x: &[f32], m: usize, y: &mut [f32]) {
+    for h in &s.halves {
+        linear_rows(kern, &h.lin, &x[h.in_off..], s.inp, m, &mut y[h.out_off..], s.out);
+    }
+}
+
+pub fn slinear(kern: &Kernels, th: &Threads, s: &SLinear, x: &[f32], m: usize, y: &mut [f32]) {
+    let yp = SyncPtr::new(y);
+    th.run(m.div_ceil(ROWS), &|t, _| {
+        let (r0, r1) = (t * ROWS, ((t + 1) * ROWS).min(m));
+        // SAFETY: task t owns rows r0..r1 of y.
+        let yt = unsafe { yp.slice(r0 * s.out, (r1 - r0) * s.out) };
+        slinear_rows(kern, s, &x[r0 * s.inp..r1 * s.inp], r1 - r0, yt);
+    });
+}
+
+/// LayerNorm of each row (split: each half on its own).
+pub fn norm_rows(kern: &Kernels, n: &NormW, x: &mut [f32], d: usize, eps: f32) {
+    for row in x.chunks_exact_mut(d) {
+        match n {
+            NormW::Split { vis, pos } => {
+                let (a, b) = row.split_at_mut(d / 2);
+                (kern.layer_norm)(a, &vis.0, &vis.1, eps);
+                (kern.layer_norm)(b, &pos.0, &pos.1, eps);
+            }
+            NormW::Full { w, b } => (kern.layer_norm)(row, w, b, eps),
+        }
+    }
+}
+
+/// Pack `B[k × n]` given element by element (`at(kk, j)`), panels of `nr`.
+pub fn pack_with(dst: &mut [f32], k: usize, n: usize, nr: usize, at: impl Fn(usize, usize) -> f32) {
+    for p in 0..n.div_ceil(nr) {
+        let cols = nr.min(n - p * nr);
+        for kk in 0..k {
+            let row = &mut dst[(p * k + kk) * nr..(p * k + kk + 1) * nr];
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if j < cols { at(kk, p * nr + j) } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// Per-head packing of keys (`Kᵀ`, k = dh) and of half-major values (k = keys).
+pub fn pack_heads(
+    kern: &Kernels,
+    th: &Threads,
+    kproj: &[f32],
+    vproj: &[f32],
+    nk: usize,
+    d: usize,
+    heads: usize,
+    kp: &mut [f32],
+    vp: &mut [f32],
+) {
+    let (dh, nr) = (d / heads, kern.gemm.nr);
+    let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
+    let (kptr, vptr) = (SyncPtr::new(kp), SyncPtr::new(vp));
+    th.run(2 * heads, &|t, _| {
+        let h = t / 2;
+        if t % 2 == 0 {
+            // SAFETY: task (h, keys) owns head h's key panels.
+            let dst = unsafe { kptr.slice(h * klen, klen) };
+            pack_b_transposed(dst, &kproj[h * dh..], dh, nk, d, nr);
+        } else {
+            // SAFETY: task (h, values) owns head h's value panels.
+            let dst = unsafe { vptr.slice(h * vlen, vlen) };
+            let half = dh / 2;
+            pack_with(dst, nk, dh, nr, |kk, j| {
+                let col = if j < half { h * half + j } else { d / 2 + h * half + j - half };
+                vproj[kk * d + col]
+            });
+        }
+    });
+}
+
+/// Floats of the per-head packings for `nk` keys.
+pub fn heads_len(kern: &Kernels, nk: usize, d: usize, heads: usize) -> (usize, usize) {
+    let (dh, nr) = (d / heads, kern.gemm.nr);
+    (heads * packed_len(dh, nk, nr), heads * packed_len(nk, dh, nr))
+}
+
+/// Per-thread attention scratch.
+pub struct AttnScratch {
+    s: Vec<f32>,
+    o: Vec<f32>,
+    m: Vec<f32>,
+    l: Vec<f32>,
+}
+
+impl AttnScratch {
+    pub fn new(dh: usize) -> Self {
+        AttnScratch { s: vec![0.0; BQ * BK], o: vec![0.0; BQ * dh], m: vec![0.0; BQ], l: vec![0.0; BQ] }
+    }
+}
+
+/// Multi-head attention with an online softmax over key tiles: the queries × keys score
+/// matrix never exists beyond one `BQ × BK` tile. `q` is pre-scaled by `1/sqrt(dh)`;
+/// `out` is half-major `[nq × d]` like the values.
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    kern: &Kernels,
+    th: &Threads,
+    q: &[f32],
+    nq: usize,
+    d: usize,
+    heads: usize,
+    kp: &[f32],
+    vp: &[f32],
+    nk: usize,
+    out: &mut [f32],
+    scratch: &PerThread<AttnScratch>,
+) {
+    let (dh, nr) = (d / heads, kern.gemm.nr);
+    let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
+    let blocks = nq.div_ceil(BQ);
+    let optr = SyncPtr::new(out);
+    th.run(heads * blocks, &|t, slot| {
+        let (h, qb) = (t / blocks, t % blocks);
+        let (q0, rows) = (qb * BQ, BQ.min(nq - qb * BQ));
+        // SAFETY: one task per slot at a time.
+        let sc = unsafe { scratch.get(slot) };
+        let AttnScratch { s, o, m, l } = sc;
+        m.fill(f32::NEG_INFINITY);
+        l.fill(0.0);
+        o.fill(0.0);
+        let kpan = Panels::new(&kp[h * klen..(h + 1) * klen], dh, nk, nr);
+        let vpan = Panels::new(&vp[h * vlen..(h + 1) * vlen], nk, dh, nr);
+        for k0 in (0..nk).step_by(BK) {
+            let kn = BK.min(nk - k0);
+            kern.gemm.run(rows, &q[q0 * d + h * dh..], d, kpan.cols(k0, kn), s, BK, false);
+            for r in 0..rows {
+                let row = &mut s[r * BK..r * BK + kn];
+                let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                let mnew = m[r].max(mx);
+                let corr = exp_f32(m[r] - mnew);
+                let sum = (kern.exp_sub_sum)(row, mnew);
+                l[r] = l[r] * corr + sum;
+                m[r] = mnew;
+                for v in &mut o[r * dh..(r + 1) * dh] {
+                    *v *= corr;
+                }
+            }
+            kern.gemm.run(rows, s, BK, vpan.rows(k0, kn), o, dh, true);
+        }
+        let half = dh / 2;
+        for r in 0..rows {
+            let inv = 1.0 / l[r];
+            // SAFETY: task (h, qb) owns head h's columns of rows q0..q0+rows.
+            let dst = unsafe { optr.slice((q0 + r) * d, d) };
+            for j in 0..half {
+                dst[h * half + j] = o[r * dh + j] * inv;
+                dst[d / 2 + h * half + j] = o[r * dh + half + j] * inv;
+            }
+        }
+    });
+}
+
+/// Convolution (BatchNorm folded) + optional residual + ReLU, NHWC, as an implicit GEMM:
+/// each task gathers the patches of `PIX` output pixels into a per-thread block and runs
+/// one GEMM on it; the whole-image im2col never exists.
+#[allow(clippy::too_many_arguments)]
+pub fn conv(
+    kern: &Kernels,
+    th: &Threads,
+    c: &Conv,
+    x: &[f32],
+    h: usize,
+    w: usize,
+    y: &mut [f32],
+    residual: Option<&[f32]>,
+    relu: bool,
+    scratch: &PerThread<Vec<f32>>,
+) {
+    let (ho, wo) = (h / c.stride, w / c.stride);
+    let (k, cin, cout, ks) = (c.lin.k, c.cin, c.cout, c.kernel);
+    let pad = ks / 2;
+    let npx = ho * wo;
+    let direct = ks == 1 && c.stride == 1;
+    let yp = SyncPtr::new(y);
+    th.run(npx.div_ceil(PIX), &|t, slot| {
+        let (p0, p1) = (t * PIX, ((t + 1) * PIX).min(npx));
+        let n = p1 - p0;
+        // SAFETY: task t owns output pixels p0..p1.
+        let yt = unsafe { yp.slice(p0 * cout, n * cout) };
+        let a: &[f32] = if direct {
+            &x[p0 * cin..p1 * cin]
+        } else {
+            // SAFETY: one task per slot at a time.
+            let buf = unsafe { scratch.get(slot) };
+            for (i, p) in (p0..p1).enumerate() {
+                let (oy, ox) = (p / wo, p % wo);
+                let row = &mut buf[i * k..(i + 1) * k];
+                for ky in 0..ks {
+                    let iy = (oy * c.stride + ky) as isize - pad as isize;
+                    for kx in 0..ks {
+                        let ix = (ox * c.stride + kx) as isize - pad as isize;
+                        let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
+                        if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
+                            dst.fill(0.0);
+                        } else {
+                            let s = (iy as usize * w + ix as usize) * cin;
+                            dst.copy_from_slice(&x[s..s + cin]);
+                        }
+                    }
+                }
+            }
+            &buf[..n * k]
+        };
+        kern.gemm.run(n, a, k, c.lin.panels(), yt, cout, false);
+        for (i, row) in yt.chunks_exact_mut(cout).enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                let mut s = *v + c.lin.bias[j];
+                if let Some(r) = residual {
+                    s += r[(p0 + i) * cout + j];
+                }
+                *v = if relu { s.max(0.0) } else { s };
+            }
+        }
+    });
+}
+
+/// Scratch floats a convolution task needs.
+pub fn conv_scratch(c: &Conv) -> usize {
+    PIX * c.lin.k
+}
+
+/// Best column (first on ties) and its score per row of `q[lq × d] · Hᵀ`, `H` packed
+/// `[d × t]`; with `maps`, the scaled scores are written too. The maps need not exist.
+#[allow(clippy::too_many_arguments)]
+pub fn correlate_argmax(
+    kern: &Kernels,
+    th: &Threads,
+    q: &[f32],
+    lq: usize,
+    d: usize,
+    hp: Panels,
+    scale: f32,
+    best: &mut [(usize, f32)],
+    maps: Option<&mut [f32]>,
+    scratch: &PerThread<AttnScratch>,
+) {
+    let t = hp.n;
+    let blocks = lq.div_ceil(BQ);
+    let bptr = best.as_mut_ptr() as usize;
+    let mptr = maps.map(|m| SyncPtr::new(m));
+    th.run(blocks, &|b, slot| {
+        let (q0, rows) = (b * BQ, BQ.min(lq - b * BQ));
+        // SAFETY: one task per slot at a time; task b owns rows q0..q0+rows of best/maps.
+        let sc = unsafe { scratch.get(slot) };
+        let best = unsafe { std::slice::from_raw_parts_mut((bptr as *mut (usize, f32)).add(q0), rows) };
+        best.fill((0, f32::NEG_INFINITY));
+        for c0 in (0..t).step_by(BK) {
+            let cn = BK.min(t - c0);
+            kern.gemm.run(rows, &q[q0 * d..], d, hp.cols(c0, cn), &mut sc.s, BK, false);
+            for (r, bst) in best.iter_mut().enumerate() {
+                let row = &sc.s[r * BK..r * BK + cn];
+                for (j, &v) in row.iter().enumerate() {
+                    if v > bst.1 {
+                        *bst = (c0 + j, v);
+                    }
+                }
+                if let Some(mp) = &mptr {
+                    // SAFETY: row q0 + r belongs to this task.
+                    let dst = unsafe { mp.slice((q0 + r) * t + c0, cn) };
+                    for (o, &v) in dst.iter_mut().zip(row) {
+                        *o = v * scale;
+                    }
+                }
+            }
+        }
+        for bst in best.iter_mut() {
+            bst.1 *= scale;
+        }
+    });
+}
+
+/// `dst[H·W × c] += nearest-upsampled src[(H/s)·(W/s) × c]`.
+pub fn add_upsampled(th: &Threads, dst: &mut [f32], h: usize, w: usize, c: usize, src: &[f32], s: usize) {
+    let dp = SyncPtr::new(dst);
+    let ws = w / s;
+    th.run(h, &|y, _| {
+        // SAFETY: task y owns row y.
+        let row = unsafe { dp.slice(y * w * c, w * c) };
+        let srow = &src[(y / s) * ws * c..];
+        for x in 0..w {
+            let (o, i) = (&mut row[x * c..(x + 1) * c], &srow[(x / s) * c..(x / s + 1) * c]);
+            for (a, b) in o.iter_mut().zip(i) {
+                *a += b;
+            }
+        }
+    });
+}
+
+/// Window centre for a coarse match: the pixel rounded half up, clamped to the image.
+pub fn window_centre(coarse: [f32; 2], w: usize, h: usize) -> [usize; 2] {
+    let c = |v: f32, n: usize| ((v + 0.5).floor().max(0.0) as usize).min(n - 1);
+    [c(coarse[0], w), c(coarse[1], h)]
+}
+
+/// Refinement: per query, the source FPN descriptor at the query pixel against the target
+/// FPN features in the `win × win` window around the coarse match; the best (first on
+/// ties, positions outside the image skipped) is the refined match.
+#[allow(clippy::too_many_arguments)]
+pub fn refine(
+    th: &Threads,
+    src: &[f32],
+    tgt: &[f32],
+    sw: usize,
+    tw: usize,
+    thh: usize,
+    f: usize,
+    win: usize,
+    queries: &[[usize; 2]],
+    coarse: &[[f32; 2]],
+    out: &mut [[f32; 2]],
+) {
+    let optr = out.as_mut_ptr() as usize;
+    let r = (win / 2) as isize;
+    let per = 32;
+    th.run(queries.len().div_ceil(per), &|task, _| {
+        let (i0, i1) = (task * per, ((task + 1) * per).min(queries.len()));
+        for i in i0..i1 {
+            let [qx, qy] = queries[i];
+            let desc = &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f];
+            let [cx, cy] = window_centre(coarse[i], tw, thh);
+            let mut best = (f32::NEG_INFINITY, [cx as f32, cy as f32]);
+            for dy in -r..=r {
+                let y = cy as isize + dy;
+                if y < 0 || y as usize >= thh {
+                    continue;
+                }
+                for dx in -r..=r {
+                    let x = cx as isize + dx;
+                    if x < 0 || x as usize >= tw {
+                        continue;
+                    }
+                    let p = (y as usize * tw + x as usize) * f;
+                    let score = dot(desc, &tgt[p..p + f]);
+                    if score > best.0 {
+                        best = (score, [x as f32, y as f32]);
+                    }
+                }
+            }
+            // SAFETY: the task owns entries i0..i1.
+            unsafe { *(optr as *mut [f32; 2]).add(i) = best.1 };
+        }
+    });
+}
+
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut s = [0f32; 8];
+    let mut ca = a.chunks_exact(8);
+    let mut cb = b.chunks_exact(8);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for j in 0..8 {
+            s[j] += x[j] * y[j];
+        }
+    }
+    let mut t = s.iter().sum::<f32>();
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        t += x * y;
+    }
+    t
+}

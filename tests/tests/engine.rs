@@ -1,0 +1,133 @@
+//! The engine against the candle reference on sam-tiny (random weights, real image crops):
+//! tokens, maps and refined matches within tolerance, coarse argmax identical except where
+//! the reference's top two scores are closer than the tolerance; bit-identical results for
+//! any thread count; every ISA this CPU runs.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
+use sam_runtime::kernels::Isa;
+use sam_runtime::pipeline::{load_image, prepare, Prepared};
+use sam_runtime::reference::{self, Sam};
+use sam_runtime::weights;
+use sam_spec::Spec;
+
+/// Map values: f32 differences between fused kernels and candle (FMA, blocked sums).
+const MAP_TOL: f32 = 2e-3;
+const TOKEN_TOL: f32 = 1e-4;
+
+fn prepared(spec: &Spec, rel: &str, crop: (u32, u32, u32, u32)) -> Prepared {
+    let img = load_image(common::data_dir().join(rel)).unwrap().crop_imm(crop.0, crop.1, crop.2, crop.3);
+    prepare(spec, &img, rel).unwrap()
+}
+
+fn tensor(p: &Prepared) -> Tensor {
+    Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).unwrap()
+}
+
+struct Run {
+    src: EncodedImage,
+    matches: BatchMatches,
+    maps: Vec<f32>,
+}
+
+fn run_engine(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run {
+    let eng = Engine::new(spec, w, &EngineOptions { isa: Some(isa), threads }).unwrap();
+    let mut ws = eng.workspace();
+    let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
+    eng.encode(s, &mut ws, &mut es).unwrap();
+    eng.encode(t, &mut ws, &mut et).unwrap();
+    let mut out = BatchMatches::default();
+    let mut maps = vec![0.0; q.len() * et.tokens_len()];
+    eng.match_batch(&mut ws, &es, &mut et, q, &mut out, Some(&mut maps)).unwrap();
+    Run { src: es, matches: out, maps }
+}
+
+fn check_against_reference(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u32, u32, u32, u32)) {
+    let w = weights::init(spec, seed);
+    let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), spec).unwrap();
+    let s = prepared(spec, pair.0, crop);
+    let t = prepared(spec, pair.1, crop);
+    let q: Vec<[usize; 2]> = (0..spec.latent.queries.min(70)).map(|i| [(i * 37 + 5) % s.width, (i * 23 + 3) % s.height]).collect();
+    let (rs, _, ro) = sam.forward(&tensor(&s), &tensor(&t), &q).unwrap();
+    let ref_maps: Vec<Vec<f32>> = ro.maps.to_vec2().unwrap();
+    let ref_tokens: Vec<f32> = rs.tokens.flatten_all().unwrap().to_vec1().unwrap();
+
+    for isa in Isa::available() {
+        let r = run_engine(spec, &w, isa, 2, &s, &t, &q);
+        let dt = r.src.tokens.iter().zip(&ref_tokens).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(dt < TOKEN_TOL, "{isa:?}: tokens differ by {dt}");
+        let tn = ref_maps[0].len();
+        let mut worst = 0f32;
+        for (i, row) in ref_maps.iter().enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                worst = worst.max((r.maps[i * tn + j] - v).abs());
+            }
+            let cell = r.matches.cells[i];
+            if cell != ro.cells[i] {
+                let top = row[ro.cells[i]];
+                assert!(top - row[cell] < MAP_TOL, "{isa:?} query {i}: argmax {cell} vs reference {} (gap {})", ro.cells[i], top - row[cell]);
+            } else {
+                let (er, rr) = (r.matches.refined[i], ro.refined[i]);
+                // Window ties aside, the refined match is the same pixel.
+                if er != rr {
+                    let wm: Vec<f32> = ro.window_maps.as_ref().unwrap().get(i).unwrap().to_vec1().unwrap();
+                    let best = wm.iter().cloned().fold(f32::MIN, f32::max);
+                    let mut sorted = wm.clone();
+                    sorted.sort_by(|a, b| b.partial_cmp(a).unwrap());
+                    assert!(best - sorted[1] < 1e-3, "{isa:?} query {i}: refined {er:?} vs {rr:?}");
+                }
+            }
+        }
+        let agree = (0..q.len()).filter(|&i| r.matches.cells[i] == ro.cells[i]).count();
+        let same_refined = (0..q.len()).filter(|&i| r.matches.refined[i] == ro.refined[i]).count();
+        eprintln!("{isa:?}: worst map diff {worst:e}, token diff {dt:e}, argmax agree {agree}/{}, refined agree {same_refined}", q.len());
+        assert!(worst < MAP_TOL, "{isa:?}: maps differ by {worst}");
+        assert!(agree * 10 >= q.len() * 9, "{isa:?}: only {agree} argmax agree");
+        // Bit-identical for another thread count.
+        let r1 = run_engine(spec, &w, isa, 1, &s, &t, &q);
+        assert_eq!(r1.matches, r.matches, "{isa:?}: 1 vs 2 threads");
+        assert_eq!(r1.maps, r.maps);
+    }
+}
+
+#[test]
+fn tiny_engine_matches_the_reference() {
+    let spec = common::tiny_spec(192);
+    check_against_reference(&spec, 21, ("homography/graf/1.png", "homography/graf/2.png"), (220, 160, 320, 240));
+}
+
+#[test]
+fn ablation_variants_match_the_reference() {
+    let tiny = include_str!("../../model-spec/specs/sam-tiny.toml");
+    let dense = tiny.replace("[[1, 1], [0, 1]]", "[[1, 1], [1, 1]]").replace("norm = \"split\"", "norm = \"full\"");
+    let bare = tiny
+        .replace("latents = 32", "latents = 0")
+        .replace("output_cross_attention = true", "output_cross_attention = false")
+        .replace("enabled = true", "enabled = false");
+    for text in [dense, bare] {
+        let mut spec = Spec::from_toml_str(&text).unwrap();
+        spec.input.longer_side = 128;
+        check_against_reference(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+    }
+}
+
+#[test]
+fn bad_queries_and_inputs_are_typed_errors() {
+    let spec = common::tiny_spec(128);
+    let w = weights::init(&spec, 1);
+    let eng = Engine::new(&spec, &w, &EngineOptions::default()).unwrap();
+    let mut ws = eng.workspace();
+    let p = prepared(&spec, "homography/graf/1.png", (0, 0, 256, 192));
+    let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
+    eng.encode(&p, &mut ws, &mut es).unwrap();
+    eng.encode(&p, &mut ws, &mut et).unwrap();
+    let mut out = BatchMatches::default();
+    let e = eng.match_batch(&mut ws, &es, &mut et, &[[p.width, 0]], &mut out, None).unwrap_err();
+    assert!(e.to_string().contains("outside"), "{e}");
+    assert!(eng.match_batch(&mut ws, &es, &mut et, &[], &mut out, None).is_err());
+    let mut bad = p.clone();
+    bad.width -= 1;
+    assert!(eng.encode(&bad, &mut ws, &mut es).is_err());
+}
