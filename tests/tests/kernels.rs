@@ -94,6 +94,7 @@ proptest! {
             let s2 = (k.exp_sub_sum)(&mut a2, 1.5);
             prop_assert_eq!(s1.to_bits(), s2.to_bits());
             prop_assert_eq!(&a1, &a2);
+            prop_assert_eq!((oracle.row_max)(&x).to_bits(), (k.row_max)(&x).to_bits());
             let (mut g1, mut g2) = (x.clone(), x.clone());
             (oracle.gelu)(&mut g1);
             (k.gelu)(&mut g2);

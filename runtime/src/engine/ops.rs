@@ -169,7 +169,7 @@ pub fn attention(
             kern.gemm.run(rows, &q[q0 * d + h * dh..], d, kpan.cols(k0, kn), s, BK, false);
             for r in 0..rows {
                 let row = &mut s[r * BK..r * BK + kn];
-                let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                let mx = (kern.row_max)(row);
                 let mnew = m[r].max(mx);
                 let corr = exp_f32(m[r] - mnew);
                 let sum = (kern.exp_sub_sum)(row, mnew);

@@ -11,8 +11,9 @@ pub fn exp_f32(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
-    let x = x.clamp(-87.336_55, 88.376_26);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let x = x.max(-87.336_55).min(88.376_26);
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let mut p = 1.987_569_1e-4;
     p = p * r + 1.398_199_9e-3;
@@ -21,26 +22,171 @@ pub fn exp_f32(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 0.5;
     let y = p * r * r + r + 1.0;
-    let bits = ((n as i32 + 127) as u32) << 23;
+    // t's low mantissa bits hold n: 2^n from them, with no float-to-int conversion.
+    let bits = t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23;
     y * f32::from_bits(bits)
 }
 
-#[inline(always)]
+/// Lanes of the partial sums in [`exp_sub_sum`]: element `i` of a full chunk goes to lane
+/// `i % 16`, so the 16-wide AVX-512 and 2×8-wide AVX2 paths add in the scalar order.
+const LANES: usize = 16;
+
+fn reduce16(s: &[f32; LANES]) -> f32 {
+    let mut t = [0f32; 8];
+    for i in 0..8 {
+        t[i] = s[i] + s[i + 8];
+    }
+    ((t[0] + t[4]) + (t[1] + t[5])) + ((t[2] + t[6]) + (t[3] + t[7]))
+}
+
+/// Scalar oracle of `x[i] = exp(x[i] - max)`, returning the sum.
 fn exp_sub_sum(x: &mut [f32], max: f32) -> f32 {
-    // Eight partial sums: a fixed order, the same on every ISA.
-    let mut s = [0f32; 8];
-    let mut chunks = x.chunks_exact_mut(8);
-    for c in &mut chunks {
-        for (v, acc) in c.iter_mut().zip(s.iter_mut()) {
-            *v = exp_f32(*v - max);
-            *acc += *v;
-        }
-    }
-    for (v, acc) in chunks.into_remainder().iter_mut().zip(s.iter_mut()) {
+    let mut s = [0f32; LANES];
+    for (i, v) in x.iter_mut().enumerate() {
         *v = exp_f32(*v - max);
-        *acc += *v;
+        s[i % LANES] += *v;
     }
-    ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7]))
+    reduce16(&s)
+}
+
+/// Largest element (`-inf` for an empty slice); inputs are never NaN.
+fn row_max(x: &[f32]) -> f32 {
+    x.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a })
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::{reduce16, LANES};
+    use core::arch::x86_64::*;
+
+    /// exp_f32 on 16 lanes, the same operations in the same order.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn exp16(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.336_55)), _mm512_set1_ps(88.376_26));
+        let round = _mm512_set1_ps(12_582_912.0);
+        let t = _mm512_add_ps(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)), round);
+        let n = _mm512_sub_ps(t, round);
+        let r = _mm512_sub_ps(_mm512_sub_ps(x, _mm512_mul_ps(n, _mm512_set1_ps(0.693_359_4))), _mm512_mul_ps(n, _mm512_set1_ps(-2.121_944_4e-4)));
+        let mut p = _mm512_set1_ps(1.987_569_1e-4);
+        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+            p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(c));
+        }
+        let y = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(p, r), r), r), _mm512_set1_ps(1.0));
+        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(0x4b40_0000)), _mm512_set1_epi32(127)));
+        _mm512_mul_ps(y, _mm512_castsi512_ps(bits))
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp_sub_sum_avx512(x: &mut [f32], max: f32) -> f32 {
+        let m = _mm512_set1_ps(max);
+        let mut acc = _mm512_setzero_ps();
+        let mut chunks = x.chunks_exact_mut(LANES);
+        for c in &mut chunks {
+            let v = exp16(_mm512_sub_ps(_mm512_loadu_ps(c.as_ptr()), m));
+            _mm512_storeu_ps(c.as_mut_ptr(), v);
+            acc = _mm512_add_ps(acc, v);
+        }
+        let rem = chunks.into_remainder();
+        if !rem.is_empty() {
+            let k: __mmask16 = ((1u32 << rem.len()) - 1) as u16;
+            let v = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, rem.as_ptr()), m));
+            _mm512_mask_storeu_ps(rem.as_mut_ptr(), k, v);
+            acc = _mm512_mask_add_ps(acc, k, acc, v);
+        }
+        let mut s = [0f32; LANES];
+        _mm512_storeu_ps(s.as_mut_ptr(), acc);
+        reduce16(&s)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn row_max_avx512(x: &[f32]) -> f32 {
+        let mut acc = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut chunks = x.chunks_exact(LANES);
+        for c in &mut chunks {
+            acc = _mm512_max_ps(acc, _mm512_loadu_ps(c.as_ptr()));
+        }
+        let m = _mm512_reduce_max_ps(acc);
+        chunks.remainder().iter().fold(m, |a, &b| if b > a { b } else { a })
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exp8(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.336_55)), _mm256_set1_ps(88.376_26));
+        let round = _mm256_set1_ps(12_582_912.0);
+        let t = _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)), round);
+        let n = _mm256_sub_ps(t, round);
+        let r = _mm256_sub_ps(_mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(0.693_359_4))), _mm256_mul_ps(n, _mm256_set1_ps(-2.121_944_4e-4)));
+        let mut p = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+            p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(c));
+        }
+        let y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(p, r), r), r), _mm256_set1_ps(1.0));
+        let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(0x4b40_0000)), _mm256_set1_epi32(127)));
+        _mm256_mul_ps(y, _mm256_castsi256_ps(bits))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn exp_sub_sum_avx2(x: &mut [f32], max: f32) -> f32 {
+        let m = _mm256_set1_ps(max);
+        let (mut lo, mut hi) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+        let mut chunks = x.chunks_exact_mut(LANES);
+        for c in &mut chunks {
+            let a = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), m));
+            let b = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr().add(8)), m));
+            _mm256_storeu_ps(c.as_mut_ptr(), a);
+            _mm256_storeu_ps(c.as_mut_ptr().add(8), b);
+            lo = _mm256_add_ps(lo, a);
+            hi = _mm256_add_ps(hi, b);
+        }
+        let mut s = [0f32; LANES];
+        _mm256_storeu_ps(s.as_mut_ptr(), lo);
+        _mm256_storeu_ps(s.as_mut_ptr().add(8), hi);
+        for (i, v) in chunks.into_remainder().iter_mut().enumerate() {
+            *v = super::exp_f32(*v - max);
+            s[i] += *v;
+        }
+        reduce16(&s)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn row_max_avx2(x: &[f32]) -> f32 {
+        let mut acc = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut chunks = x.chunks_exact(8);
+        for c in &mut chunks {
+            acc = _mm256_max_ps(acc, _mm256_loadu_ps(c.as_ptr()));
+        }
+        let mut s = [0f32; 8];
+        _mm256_storeu_ps(s.as_mut_ptr(), acc);
+        let m = s.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
+        chunks.remainder().iter().fold(m, |a, &b| if b > a { b } else { a })
+    }
+}
+
+pub(crate) fn exp_sub_sum_f32__scalar(x: &mut [f32], max: f32) -> f32 {
+    exp_sub_sum(x, max)
+}
+pub(crate) fn row_max_f32__scalar(x: &[f32]) -> f32 {
+    row_max(x)
+}
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn exp_sub_sum_f32__avx512(x: &mut [f32], max: f32) -> f32 {
+    // SAFETY: only reachable through `Isa::kernels`, which checks the CPU.
+    unsafe { simd::exp_sub_sum_avx512(x, max) }
+}
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn exp_sub_sum_f32__avx2(x: &mut [f32], max: f32) -> f32 {
+    // SAFETY: as above.
+    unsafe { simd::exp_sub_sum_avx2(x, max) }
+}
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn row_max_f32__avx512(x: &[f32]) -> f32 {
+    // SAFETY: as above.
+    unsafe { simd::row_max_avx512(x) }
+}
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn row_max_f32__avx2(x: &[f32]) -> f32 {
+    // SAFETY: as above.
+    unsafe { simd::row_max_avx2(x) }
 }
 
 #[inline(always)]
@@ -106,6 +252,5 @@ macro_rules! per_isa {
     };
 }
 
-per_isa!(exp_sub_sum: fn(x: &mut [f32], max: f32) -> f32; exp_sub_sum_f32__scalar, exp_sub_sum_f32__avx2, exp_sub_sum_f32__avx512);
 per_isa!(gelu: fn(x: &mut [f32]); gelu_f32__scalar, gelu_f32__avx2, gelu_f32__avx512);
 per_isa!(layer_norm: fn(x: &mut [f32], w: &[f32], b: &[f32], eps: f32); layer_norm_f32__scalar, layer_norm_f32__avx2, layer_norm_f32__avx512);

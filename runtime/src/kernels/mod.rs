@@ -57,6 +57,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel },
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
+                row_max: e::row_max_f32__scalar,
                 gelu: e::gelu_f32__scalar,
                 layer_norm: e::layer_norm_f32__scalar,
             },
@@ -65,6 +66,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel },
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
+                row_max: e::row_max_f32__avx2,
                 gelu: e::gelu_f32__avx2,
                 layer_norm: e::layer_norm_f32__avx2,
             },
@@ -73,6 +75,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel },
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
+                row_max: e::row_max_f32__avx512,
                 gelu: e::gelu_f32__avx512,
                 layer_norm: e::layer_norm_f32__avx512,
             },
@@ -89,6 +92,8 @@ pub struct Kernels {
     pub gemm: Gemm,
     /// `x[i] = exp(x[i] - max)`, returns the sum.
     pub exp_sub_sum: fn(&mut [f32], f32) -> f32,
+    /// Largest element.
+    pub row_max: fn(&[f32]) -> f32,
     /// GELU (tanh approximation) in place.
     pub gelu: fn(&mut [f32]),
     /// LayerNorm of one vector in place: `(x - mean) / sqrt(var + eps) * w + b`.
