@@ -388,7 +388,7 @@ impl Validator {
             self.err("name", format!("`{}` must be non-empty and use only [a-z0-9_-]", s.name));
         }
         let d = s.tokens.d_model;
-        if d == 0 || d % 2 != 0 {
+        if d == 0 || !d.is_multiple_of(2) {
             self.err("tokens.d_model", format!("D = {d} must be a positive even number (two halves)"));
         }
         let visual = s.visual_channels();
@@ -434,7 +434,7 @@ impl Validator {
                 need_div = need_div.max(self.cnn("refinement.cnn", cnn));
             }
             let r = &s.refinement;
-            if r.window == 0 || r.window % 2 == 0 {
+            if r.window == 0 || r.window.is_multiple_of(2) {
                 self.err("refinement.window", format!("must be odd, got {}", r.window));
             }
             if r.fpn_channels == 0 {
@@ -442,7 +442,7 @@ impl Validator {
             }
             self.positive_finite("refinement.scale", r.scale);
         }
-        if inp.divisible_by == 0 || inp.divisible_by % need_div.max(1) != 0 {
+        if inp.divisible_by == 0 || !inp.divisible_by.is_multiple_of(need_div.max(1)) {
             self.err(
                 "input.divisible_by",
                 format!("is {}, must be a positive multiple of the CNN stride {need_div}", inp.divisible_by),
@@ -507,7 +507,7 @@ impl Validator {
 
         // latent stack
         let l = &s.latent;
-        if l.heads == 0 || (d / 2) % l.heads != 0 {
+        if l.heads == 0 || !(d / 2).is_multiple_of(l.heads) {
             self.err(
                 "latent.heads",
                 format!("{} heads must divide each half (D/2 = {}) evenly", l.heads, d / 2),
@@ -516,7 +516,7 @@ impl Validator {
         if l.queries == 0 {
             self.err("latent.queries", "L must be at least 1");
         }
-        if l.mlp_hidden == 0 || l.mlp_hidden % 2 != 0 {
+        if l.mlp_hidden == 0 || !l.mlp_hidden.is_multiple_of(2) {
             self.err("latent.mlp_hidden", format!("must be positive and even (two halves), got {}", l.mlp_hidden));
         }
         self.positive_finite("latent.norm_eps", l.norm_eps);

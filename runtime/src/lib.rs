@@ -16,6 +16,9 @@
 //! - **The reference is the oracle.** The candle graph (`reference`, feature `reference`)
 //!   is the independent computation the engine is tested against.
 
+// Kernels take many scalar sizes by design.
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 pub mod engine;
 pub mod kernels;
 pub mod pipeline;

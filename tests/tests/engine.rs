@@ -32,8 +32,9 @@ struct Run {
     maps: Vec<f32>,
 }
 
-fn run_engine(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run {
-    let eng = Engine::new(spec, w, &EngineOptions { isa: Some(isa), threads }).unwrap();
+#[allow(clippy::too_many_arguments)]
+fn run_engine(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, direct_conv: bool, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run {
+    let eng = Engine::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv }).unwrap();
     let mut ws = eng.workspace();
     let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
     eng.encode(s, &mut ws, &mut es).unwrap();
@@ -54,8 +55,9 @@ fn check_against_reference(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u3
     let ref_maps: Vec<Vec<f32>> = ro.maps.to_vec2().unwrap();
     let ref_tokens: Vec<f32> = rs.tokens.flatten_all().unwrap().to_vec1().unwrap();
 
-    for isa in Isa::available() {
-        let r = run_engine(spec, &w, isa, 2, &s, &t, &q);
+    let runs = Isa::available().into_iter().flat_map(|isa| [(isa, false), (isa, true)]);
+    for (isa, direct) in runs {
+        let r = run_engine(spec, &w, isa, 2, direct, &s, &t, &q);
         let dt = r.src.tokens.iter().zip(&ref_tokens).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(dt < TOKEN_TOL, "{isa:?}: tokens differ by {dt}");
         let tn = ref_maps[0].len();
@@ -82,11 +84,11 @@ fn check_against_reference(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u3
         }
         let agree = (0..q.len()).filter(|&i| r.matches.cells[i] == ro.cells[i]).count();
         let same_refined = (0..q.len()).filter(|&i| r.matches.refined[i] == ro.refined[i]).count();
-        eprintln!("{isa:?}: worst map diff {worst:e}, token diff {dt:e}, argmax agree {agree}/{}, refined agree {same_refined}", q.len());
+        eprintln!("{isa:?} direct conv {direct}: worst map diff {worst:e}, token diff {dt:e}, argmax agree {agree}/{}, refined agree {same_refined}", q.len());
         assert!(worst < MAP_TOL, "{isa:?}: maps differ by {worst}");
         assert!(agree * 10 >= q.len() * 9, "{isa:?}: only {agree} argmax agree");
         // Bit-identical for another thread count.
-        let r1 = run_engine(spec, &w, isa, 1, &s, &t, &q);
+        let r1 = run_engine(spec, &w, isa, 1, direct, &s, &t, &q);
         assert_eq!(r1.matches, r.matches, "{isa:?}: 1 vs 2 threads");
         assert_eq!(r1.maps, r.maps);
     }

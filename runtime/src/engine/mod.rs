@@ -11,6 +11,7 @@
 pub mod ops;
 pub mod pack;
 pub mod threads;
+pub mod winograd;
 
 use sam_spec::{Layout, Spec, TOKEN_STRIDE};
 
@@ -44,6 +45,9 @@ pub struct EngineOptions {
     pub isa: Option<Isa>,
     /// 0: one thread per core.
     pub threads: usize,
+    /// Direct (implicit-GEMM) convolution everywhere instead of Winograd F(2×2, 3×3) for
+    /// 3×3 stride-1 convolutions.
+    pub direct_conv: bool,
 }
 
 /// A spec compiled onto one ISA's kernels with its weights packed.
@@ -140,7 +144,7 @@ impl Engine {
         let isa = opts.isa.unwrap_or_else(Isa::detect);
         let kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
         let th = Threads::new(opts.threads).map_err(EngineError::Threads)?;
-        let model = Model::load(spec, weights, kern.gemm.nr);
+        let model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
         Ok(Engine { spec: spec.clone(), kern, th, model })
     }
 

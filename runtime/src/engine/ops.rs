@@ -210,6 +210,11 @@ pub fn conv(
     relu: bool,
     scratch: &PerThread<Vec<f32>>,
 ) {
+    if let Some(wg) = &c.wino {
+        if h.is_multiple_of(2) && w.is_multiple_of(2) {
+            return wg.run(kern, th, x, h, w, &c.lin.bias, y, residual, relu, scratch);
+        }
+    }
     let (ho, wo) = (h / c.stride, w / c.stride);
     let (k, cin, cout, ks) = (c.lin.k, c.cin, c.cout, c.kernel);
     let pad = ks / 2;
@@ -260,7 +265,7 @@ pub fn conv(
 
 /// Scratch floats a convolution task needs.
 pub fn conv_scratch(c: &Conv) -> usize {
-    PIX * c.lin.k
+    (PIX * c.lin.k).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
 }
 
 /// Best column (first on ties) and its score per row of `q[lq × d] · Hᵀ`, `H` packed
@@ -281,7 +286,7 @@ pub fn correlate_argmax(
     let t = hp.n;
     let blocks = lq.div_ceil(BQ);
     let bptr = best.as_mut_ptr() as usize;
-    let mptr = maps.map(|m| SyncPtr::new(m));
+    let mptr = maps.map(SyncPtr::new);
     th.run(blocks, &|b, slot| {
         let (q0, rows) = (b * BQ, BQ.min(lq - b * BQ));
         // SAFETY: one task per slot at a time; task b owns rows q0..q0+rows of best/maps.

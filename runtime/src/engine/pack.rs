@@ -154,6 +154,8 @@ impl Attention {
 #[derive(Debug, Clone)]
 pub struct Conv {
     pub lin: Linear,
+    /// Winograd weights for 3×3 stride-1 convolutions (unless direct convolution is asked for).
+    pub wino: Option<super::winograd::Winograd>,
     pub cin: usize,
     pub cout: usize,
     pub kernel: usize,
@@ -162,7 +164,8 @@ pub struct Conv {
 }
 
 impl Conv {
-    fn load(w: &Weights, p: &str, conv: &str, bn: &str, cin: usize, cout: usize, kernel: usize, stride: usize, relu: bool, nr: usize) -> Self {
+    #[allow(clippy::too_many_arguments)]
+    fn load(w: &Weights, p: &str, conv: &str, bn: &str, cin: usize, cout: usize, kernel: usize, stride: usize, relu: bool, nr: usize, wino: bool) -> Self {
         let wt = get(w, &format!("{p}.{conv}.weight"));
         let g = get(w, &format!("{p}.{bn}.weight"));
         let b = get(w, &format!("{p}.{bn}.bias"));
@@ -185,7 +188,9 @@ impl Conv {
         }
         let mut packed = vec![0.0; packed_len(k, cout, nr)];
         pack_b(&mut packed, &bmat, k, cout, cout, nr);
-        Conv { lin: Linear { packed, k, n: cout, nr, bias }, cin, cout, kernel, stride, relu }
+        let wino = (wino && kernel == 3 && stride == 1 && cin >= 8)
+            .then(|| super::winograd::Winograd::new(&bmat, cin, cout, nr));
+        Conv { lin: Linear { packed, k, n: cout, nr, bias }, wino, cin, cout, kernel, stride, relu }
     }
 }
 
@@ -211,7 +216,7 @@ pub struct Cnn {
 }
 
 impl Cnn {
-    pub fn load(w: &Weights, p: &str, spec: &CnnSpec, cin: usize, nr: usize) -> Self {
+    pub fn load(w: &Weights, p: &str, spec: &CnnSpec, cin: usize, nr: usize, wino: bool) -> Self {
         let n = spec.stages.len();
         let mut c = cin;
         let mut stride = 1;
@@ -222,7 +227,7 @@ impl Cnn {
             let sp = format!("{p}.stages.{s}");
             layers.push(match *st {
                 Stage::Conv { channels, kernel, stride } => Layer::Conv(Conv::load(
-                    w, &sp, "conv", "bn", c, channels, kernel, stride, !last || spec.last_relu, nr,
+                    w, &sp, "conv", "bn", c, channels, kernel, stride, !last || spec.last_relu, nr, wino,
                 )),
                 Stage::Residual { channels, blocks, stride } => Layer::Residual(
                     (0..blocks)
@@ -230,10 +235,10 @@ impl Cnn {
                             let bp = format!("{sp}.blocks.{b}");
                             let (bin, bs) = if b == 0 { (c, stride) } else { (channels, 1) };
                             Block {
-                                conv1: Conv::load(w, &bp, "conv1", "bn1", bin, channels, 3, bs, true, nr),
-                                conv2: Conv::load(w, &bp, "conv2", "bn2", channels, channels, 3, 1, false, nr),
+                                conv1: Conv::load(w, &bp, "conv1", "bn1", bin, channels, 3, bs, true, nr, wino),
+                                conv2: Conv::load(w, &bp, "conv2", "bn2", channels, channels, 3, 1, false, nr, wino),
                                 downsample: (bs != 1 || bin != channels).then(|| {
-                                    Conv::load(w, &format!("{bp}.downsample"), "conv", "bn", bin, channels, 1, bs, false, nr)
+                                    Conv::load(w, &format!("{bp}.downsample"), "conv", "bn", bin, channels, 1, bs, false, nr, wino)
                                 }),
                                 relu: !(last && b + 1 == blocks) || spec.last_relu,
                             }
@@ -263,12 +268,12 @@ pub struct Model {
 }
 
 impl Model {
-    pub fn load(spec: &Spec, w: &Weights, nr: usize) -> Self {
+    pub fn load(spec: &Spec, w: &Weights, nr: usize, wino: bool) -> Self {
         let cin = spec.input.color.channels();
         let np = spec.positional.hidden.len() + 1;
         let lat = &spec.latent;
         Model {
-            backbone: Cnn::load(w, "backbone", &spec.backbone, cin, nr),
+            backbone: Cnn::load(w, "backbone", &spec.backbone, cin, nr, wino),
             positional: (0..np).map(|i| Linear::load(w, &format!("positional.layers.{i}"), nr, 1.0)).collect(),
             layout: spec.tokens.layout,
             latents: if lat.latents > 0 { get(w, "latent.latents").to_vec() } else { vec![] },
@@ -279,7 +284,7 @@ impl Model {
             output_ca: lat.output_cross_attention.then(|| Attention::load(w, "latent.output_ca", spec, false, nr)),
             refinement: spec.refinement.enabled.then(|| {
                 let cnn_spec = spec.refinement_cnn();
-                let cnn = Cnn::load(w, "refinement.cnn", cnn_spec, cin, nr);
+                let cnn = Cnn::load(w, "refinement.cnn", cnn_spec, cin, nr, wino);
                 let lat = (0..cnn_spec.stages.len())
                     .map(|i| Linear::load(w, &format!("refinement.fpn.lateral.{i}"), nr, 1.0))
                     .collect();

@@ -97,4 +97,10 @@ impl SyncPtr {
     pub unsafe fn slice(&self, off: usize, len: usize) -> &mut [f32] {
         std::slice::from_raw_parts_mut(self.0.add(off), len)
     }
+
+    /// # Safety
+    /// `i` is inside the buffer and no other task touches it meanwhile.
+    pub unsafe fn write(&self, i: usize, v: f32) {
+        *self.0.add(i) = v;
+    }
 }

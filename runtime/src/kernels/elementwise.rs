@@ -11,6 +11,8 @@ pub fn exp_f32(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    // max/min, not clamp: the same semantics as the SIMD paths, so the bits match.
+    #[allow(clippy::manual_clamp)]
     let x = x.max(-87.336_55).min(88.376_26);
     let t = x * LOG2E + ROUND;
     let n = t - ROUND;

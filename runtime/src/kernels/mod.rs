@@ -6,6 +6,7 @@ pub mod elementwise;
 pub mod gemm;
 pub mod micro;
 pub mod peak;
+pub mod winograd;
 
 pub use gemm::{pack_b, pack_b_transposed, packed_len, Gemm, Panels};
 
@@ -60,6 +61,8 @@ impl Isa {
                 row_max: e::row_max_f32__scalar,
                 gelu: e::gelu_f32__scalar,
                 layer_norm: e::layer_norm_f32__scalar,
+                wino_input: winograd::wino_input_f32__scalar,
+                wino_output: winograd::wino_output_f32__scalar,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => Kernels {
@@ -69,6 +72,8 @@ impl Isa {
                 row_max: e::row_max_f32__avx2,
                 gelu: e::gelu_f32__avx2,
                 layer_norm: e::layer_norm_f32__avx2,
+                wino_input: winograd::wino_input_f32__avx2,
+                wino_output: winograd::wino_output_f32__avx2,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => Kernels {
@@ -78,6 +83,8 @@ impl Isa {
                 row_max: e::row_max_f32__avx512,
                 gelu: e::gelu_f32__avx512,
                 layer_norm: e::layer_norm_f32__avx512,
+                wino_input: winograd::wino_input_f32__avx512,
+                wino_output: winograd::wino_output_f32__avx512,
             },
             #[cfg(not(target_arch = "x86_64"))]
             _ => return None,
@@ -98,4 +105,7 @@ pub struct Kernels {
     pub gelu: fn(&mut [f32]),
     /// LayerNorm of one vector in place: `(x - mean) / sqrt(var + eps) * w + b`.
     pub layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
+    /// Winograd F(2×2, 3×3) input and output transforms of a block of tiles.
+    pub wino_input: winograd::InputFn,
+    pub wino_output: winograd::OutputFn,
 }
