@@ -1,41 +1,89 @@
-//! `sam-codegen`: compiles a validated SAM spec into Rust kernels specialised to its static
-//! sizes. The emitters are the subject of issue 3; until they land this crate only exposes
-//! the static sizes a generated module is specialised to, so that the runtime's build can
-//! already depend on it.
+//! `sam-codegen`: compiles a validated SAM spec into Rust source specialised to its static
+//! sizes: constants, kernels whose loops have compile-time trip counts (named by op,
+//! dtype, width and ISA: `attn_online_f32_d32__avx512`), and a kernel table per ISA that
+//! the engine selects once when it is built. The engine loops over layers; nothing here
+//! emits a monolithic forward.
+//!
+//! One emitter per node kind (`attention`, `module`, `registry`), each rendering a template
+//! from `templates/` and each with a golden test.
+//!
+//! ```text
+//! cargo run -p sam-codegen -- --spec model-spec/specs/sam.toml --dtype f32 --out /tmp/gen
+//! ```
+
+pub mod attention;
+pub mod module;
+pub mod registry;
 
 use sam_spec::Spec;
 
-/// The sizes a generated module is specialised to (everything but the spatial size).
+/// Element type of a generated variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct StaticSizes {
-    pub d_model: usize,
-    pub heads: usize,
-    pub head_dim: usize,
-    pub mlp_hidden: usize,
-    pub latents: usize,
-    pub queries: usize,
+pub enum DType {
+    F32,
 }
 
-impl StaticSizes {
-    pub fn of(spec: &Spec) -> StaticSizes {
-        StaticSizes {
-            d_model: spec.d_model(),
-            heads: spec.latent.heads,
-            head_dim: spec.head_dim(),
-            mlp_hidden: spec.latent.mlp_hidden,
-            latents: spec.latent.latents,
-            queries: spec.latent.queries,
+impl DType {
+    pub fn parse(s: &str) -> Result<DType, String> {
+        match s {
+            "f32" => Ok(DType::F32),
+            other => Err(format!("unknown dtype `{other}` (this generator emits: f32)")),
+        }
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
         }
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+/// The ISAs kernels are emitted for, with the `cfg` that guards them.
+pub const ISAS: [(&str, &str); 3] = [
+    ("scalar", ""),
+    ("avx2", "#[cfg(target_arch = \"x86_64\")]\n    "),
+    ("avx512", "#[cfg(target_arch = \"x86_64\")]\n    "),
+];
 
-    #[test]
-    fn sizes_of_the_paper_spec() {
-        let s = StaticSizes::of(&Spec::shipped("sam").unwrap());
-        assert_eq!((s.d_model, s.heads, s.head_dim, s.latents, s.queries), (256, 8, 32, 128, 1024));
+/// The templates, by file name (build scripts print `rerun-if-changed` for each).
+pub const TEMPLATES: [(&str, &str); 3] = [
+    ("module.rs.tmpl", include_str!("../templates/module.rs.tmpl")),
+    ("attention.rs.tmpl", include_str!("../templates/attention.rs.tmpl")),
+    ("registry.rs.tmpl", include_str!("../templates/registry.rs.tmpl")),
+];
+
+pub fn template(name: &str) -> &'static str {
+    TEMPLATES.iter().find(|(n, _)| *n == name).map(|(_, t)| *t).expect("known template")
+}
+
+/// Substitute `{{key}}` placeholders; every placeholder must be given.
+pub fn render(template: &str, vars: &[(&str, String)]) -> String {
+    let mut out = template.to_string();
+    for (k, v) in vars {
+        out = out.replace(&format!("{{{{{k}}}}}"), v);
     }
+    assert!(!out.contains("{{"), "unfilled placeholder in template:\n{out}");
+    out
+}
+
+/// The Rust module name of a spec variant: `sam-tiny`, f32 → `sam_tiny_f32`.
+pub fn module_name(spec: &Spec, dtype: DType) -> String {
+    format!("{}_{}", spec.name.replace('-', "_"), dtype.as_str())
+}
+
+/// The whole generated file for these specs.
+pub fn generate(specs: &[Spec], dtype: DType) -> String {
+    registry::emit(specs, dtype)
+}
+
+/// Compare generated text with a reviewed golden file in `codegen/tests/golden/`;
+/// `SAM_UPDATE_GOLDEN=1` rewrites it instead (review the diff before committing).
+#[cfg(test)]
+pub(crate) fn golden(name: &str, got: &str) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden").join(name);
+    if std::env::var_os("SAM_UPDATE_GOLDEN").is_some() {
+        std::fs::write(&path, got).unwrap();
+        return;
+    }
+    let want = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(got == want, "generated code differs from {}; rerun with SAM_UPDATE_GOLDEN=1 and review the diff\n{got}", path.display());
 }

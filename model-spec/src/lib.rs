@@ -315,6 +315,31 @@ impl Spec {
     }
 }
 
+/// The sizes generated kernels are specialised to: everything static in a spec that the
+/// kernels' loops depend on (the spatial size stays dynamic).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct StaticSizes {
+    pub d_model: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub mlp_hidden: usize,
+    pub latents: usize,
+    pub queries: usize,
+}
+
+impl StaticSizes {
+    pub fn of(spec: &Spec) -> StaticSizes {
+        StaticSizes {
+            d_model: spec.d_model(),
+            heads: spec.latent.heads,
+            head_dim: spec.head_dim(),
+            mlp_hidden: spec.latent.mlp_hidden,
+            latents: spec.latent.latents,
+            queries: spec.latent.queries,
+        }
+    }
+}
+
 /// FLOPs of one pair, by stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Flops {

@@ -133,3 +133,45 @@ fn bad_queries_and_inputs_are_typed_errors() {
     bad.width -= 1;
     assert!(eng.encode(&bad, &mut ws, &mut es).is_err());
 }
+
+#[test]
+fn shipped_specs_run_their_generated_kernels() {
+    for name in ["sam", "sam-tiny"] {
+        let spec = Spec::shipped(name).unwrap();
+        let eng = Engine::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, direct_conv: false }).unwrap();
+        assert_eq!(eng.compiled(), Some(name));
+        assert_eq!(eng.attention_kernel(), "attn_online_f32_d32__scalar");
+        let best = Engine::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();
+        assert!(best.attention_kernel().ends_with(Isa::detect().suffix()), "{}", best.attention_kernel());
+    }
+    // Other static sizes: the generic kernels.
+    let text = include_str!("../../model-spec/specs/sam-tiny.toml").replace("heads = 4", "heads = 2");
+    let spec = Spec::from_toml_str(&text).unwrap();
+    let eng = Engine::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();
+    assert_eq!((eng.compiled(), eng.attention_kernel()), (None, "attn_online_f32_dyn"));
+}
+
+#[test]
+fn generated_attention_is_bit_identical_to_the_generic_kernel() {
+    use sam_runtime::engine::ops::{self, AttnScratch};
+    use sam_runtime::engine::threads::{PerThread, Threads};
+    use sam_runtime::engine::compiled::sam_tiny_f32 as gen;
+    let (d, heads) = (gen::D_MODEL, gen::HEADS);
+    let mut rng = weights::SplitMix::new(9);
+    for isa in Isa::available() {
+        let kern = isa.kernels().unwrap();
+        let th = Threads::new(2).unwrap();
+        for &(nq, nk) in &[(1usize, 1usize), (70, 300), (130, 257)] {
+            let mut rand = |n: usize| (0..n).map(|_| rng.normal() as f32).collect::<Vec<f32>>();
+            let (q, kk, v) = (rand(nq * d), rand(nk * d), rand(nk * d));
+            let (kl, vl) = ops::heads_len(&kern, nk, d, heads);
+            let (mut kp, mut vp) = (vec![0.0; kl], vec![0.0; vl]);
+            ops::pack_heads(&kern, &th, &kk, &v, nk, d, heads, &mut kp, &mut vp);
+            let sc = PerThread::new(2, || AttnScratch::new(gen::HEAD_DIM));
+            let (mut a, mut b) = (vec![0.0; nq * d], vec![0.0; nq * d]);
+            ops::attention(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut a, &sc);
+            (gen::kernels(isa).attention)(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut b, &sc);
+            assert_eq!(a, b, "{isa:?} {nq}x{nk}");
+        }
+    }
+}

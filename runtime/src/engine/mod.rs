@@ -38,6 +38,36 @@ pub enum EngineError {
     BatchSize { max: usize, got: usize },
 }
 
+/// The kernels specialised to a spec's static sizes (generated, see `sam-codegen`), or
+/// the generic ones for a spec that was not compiled in.
+#[derive(Clone, Copy)]
+pub struct SpecKernels {
+    pub attention_name: &'static str,
+    pub attention: AttentionFn,
+}
+
+pub type AttentionFn =
+    fn(&Kernels, &Threads, &[f32], usize, usize, usize, &[f32], &[f32], usize, &mut [f32], &PerThread<AttnScratch>);
+
+impl SpecKernels {
+    pub fn generic() -> SpecKernels {
+        SpecKernels { attention_name: "attn_online_f32_dyn", attention: ops::attention }
+    }
+}
+
+/// A spec variant compiled into this build.
+pub struct Compiled {
+    pub name: &'static str,
+    pub dtype: &'static str,
+    pub sizes: sam_spec::StaticSizes,
+    pub kernels: fn(Isa) -> SpecKernels,
+}
+
+/// The generated modules and their registry (`runtime/build.rs`).
+pub mod compiled {
+    include!(concat!(env!("OUT_DIR"), "/compiled.rs"));
+}
+
 /// How to build an engine.
 #[derive(Debug, Clone, Default)]
 pub struct EngineOptions {
@@ -54,6 +84,8 @@ pub struct EngineOptions {
 pub struct Engine {
     spec: Spec,
     kern: Kernels,
+    sk: SpecKernels,
+    compiled: Option<&'static str>,
     th: Threads,
     model: Model,
 }
@@ -145,7 +177,10 @@ impl Engine {
         let kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
         let th = Threads::new(opts.threads).map_err(EngineError::Threads)?;
         let model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
-        Ok(Engine { spec: spec.clone(), kern, th, model })
+        let sizes = sam_spec::StaticSizes::of(spec);
+        let found = compiled::COMPILED.iter().find(|c| c.sizes == sizes && c.dtype == "f32");
+        let sk = found.map_or_else(SpecKernels::generic, |c| (c.kernels)(isa));
+        Ok(Engine { spec: spec.clone(), kern, sk, compiled: found.map(|c| c.name), th, model })
     }
 
     /// From safetensors bytes (a file read, or `include_bytes!`), checked against the schema.
@@ -162,6 +197,14 @@ impl Engine {
     }
     pub fn threads(&self) -> usize {
         self.th.count()
+    }
+    /// The compiled variant whose specialised kernels this engine runs, if any.
+    pub fn compiled(&self) -> Option<&'static str> {
+        self.compiled
+    }
+    /// The name of the attention kernel in use (`attn_online_f32_d32__avx512`).
+    pub fn attention_kernel(&self) -> &'static str {
+        self.sk.attention_name
     }
 
     pub fn workspace(&self) -> Workspace {
@@ -410,7 +453,7 @@ impl Engine {
         }
         if let Some(a) = &self.model.input_ca {
             ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d);
-            ops::attention(k, th, &ws.q, n, d, heads, &target.in_kp, &target.in_vp, t, &mut ws.att, &ws.attn);
+            (self.sk.attention)(k, th, &ws.q, n, d, heads, &target.in_kp, &target.in_vp, t, &mut ws.att, &ws.attn);
             self.attention_tail(a, ws, n, eps);
         }
         let (kl, vl) = ops::heads_len(k, n, d, heads);
@@ -421,7 +464,7 @@ impl Engine {
             ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d);
             ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v);
             ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
-            ops::attention(k, th, &ws.q, n, d, heads, &ws.kp, &ws.vp, n, &mut ws.att, &ws.attn);
+            (self.sk.attention)(k, th, &ws.q, n, d, heads, &ws.kp, &ws.vp, n, &mut ws.att, &ws.attn);
             self.attention_tail(a, ws, n, eps);
         }
         // Output cross-attention: the target reads the latents.
@@ -432,7 +475,7 @@ impl Engine {
                 ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v);
                 ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
                 ensure(&mut ws.tq, t * d);
-                ops::attention(k, th, &target.out_q, t, d, heads, &ws.kp, &ws.vp, n, &mut ws.tq, &ws.attn);
+                (self.sk.attention)(k, th, &target.out_q, t, d, heads, &ws.kp, &ws.vp, n, &mut ws.tq, &ws.attn);
                 ops::slinear(k, th, &a.o, &ws.tq, t, &mut ws.hout);
                 let hp = SyncPtr::new(&mut ws.hout);
                 th.run(t.div_ceil(ROWS), &|task, _| {

@@ -2,6 +2,7 @@
 //! (never sized by the thread count), so results are identical for any number of threads.
 
 use super::pack::{Conv, Linear, NormW, SLinear};
+use crate::kernels::micro::MicroFn;
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Kernels, Panels};
 
@@ -132,9 +133,35 @@ impl AttnScratch {
     }
 }
 
+/// A size either fixed at compile time (the generated, specialised kernels) or not.
+pub trait Dim: Copy + Sync {
+    fn get(self) -> usize;
+}
+
+/// A compile-time size: loops over it have constant trip counts.
+#[derive(Clone, Copy)]
+pub struct Const<const N: usize>;
+impl<const N: usize> Dim for Const<N> {
+    #[inline(always)]
+    fn get(self) -> usize {
+        N
+    }
+}
+
+/// A run-time size.
+#[derive(Clone, Copy)]
+pub struct Dyn(pub usize);
+impl Dim for Dyn {
+    #[inline(always)]
+    fn get(self) -> usize {
+        self.0
+    }
+}
+
 /// Multi-head attention with an online softmax over key tiles: the queries × keys score
 /// matrix never exists beyond one `BQ × BK` tile. `q` is pre-scaled by `1/sqrt(dh)`;
-/// `out` is half-major `[nq × d]` like the values.
+/// `out` is half-major `[nq × d]` like the values. The generic entry point; the generated
+/// code calls [`attention_with`] with the head width fixed.
 #[allow(clippy::too_many_arguments)]
 pub fn attention(
     kern: &Kernels,
@@ -149,7 +176,31 @@ pub fn attention(
     out: &mut [f32],
     scratch: &PerThread<AttnScratch>,
 ) {
-    let (dh, nr) = (d / heads, kern.gemm.nr);
+    attention_with(kern, th, q, nq, d, heads, kp, vp, nk, out, scratch, Dyn(d / heads), kern.gemm.kernel)
+}
+
+/// [`attention`] with the head width `dh` as a [`Dim`] and the score tile's microkernel
+/// `qk` (of the engine's ISA; a depth-specialised one in generated code).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub fn attention_with<H: Dim>(
+    kern: &Kernels,
+    th: &Threads,
+    q: &[f32],
+    nq: usize,
+    d: usize,
+    heads: usize,
+    kp: &[f32],
+    vp: &[f32],
+    nk: usize,
+    out: &mut [f32],
+    scratch: &PerThread<AttnScratch>,
+    head_dim: H,
+    qk: MicroFn,
+) {
+    let (dh, nr) = (head_dim.get(), kern.gemm.nr);
+    assert_eq!(dh * heads, d, "head width");
+    let qk = crate::kernels::Gemm { kernel: qk, ..kern.gemm };
     let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
     let blocks = nq.div_ceil(BQ);
     let optr = SyncPtr::new(out);
@@ -166,7 +217,7 @@ pub fn attention(
         let vpan = Panels::new(&vp[h * vlen..(h + 1) * vlen], nk, dh, nr);
         for k0 in (0..nk).step_by(BK) {
             let kn = BK.min(nk - k0);
-            kern.gemm.run(rows, &q[q0 * d + h * dh..], d, kpan.cols(k0, kn), s, BK, false);
+            qk.run(rows, &q[q0 * d + h * dh..], d, kpan.cols(k0, kn), s, BK, false);
             for r in 0..rows {
                 let row = &mut s[r * BK..r * BK + kn];
                 let mx = (kern.row_max)(row);

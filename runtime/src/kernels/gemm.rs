@@ -20,7 +20,7 @@ impl std::fmt::Debug for Gemm {
 }
 
 /// K block: a packed panel block of KC × NR floats stays in L1/L2 while MR-row tiles stream.
-const KC: usize = 256;
+pub const KC: usize = 256;
 /// M block: MC rows of A (MC × KC floats) stay in L2 across the panels.
 const MC: usize = 96;
 

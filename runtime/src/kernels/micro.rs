@@ -15,6 +15,16 @@ pub mod scalar {
     /// `a` holds `rows` rows of `k` values at stride `lda`, `p` holds `k * NR` values, and
     /// `c` holds `rows` rows of `cols` values at stride `ldc`.
     pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        kernel_k::<0>(k, a, lda, p, c, ldc, rows, cols, acc)
+    }
+
+    /// [`kernel`] with the depth fixed to `K` (`k` must equal it).
+    ///
+    /// # Safety
+    /// As [`kernel`].
+    pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        debug_assert!(K == 0 || k == K);
+        let k = if K > 0 { K } else { k };
         let mut t = [[0f32; NR]; MR];
         for kk in 0..k {
             let b = p.add(kk * NR);
@@ -42,7 +52,9 @@ pub mod avx2 {
     pub const NR: usize = 16;
 
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn tile<const R: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+    unsafe fn tile<const R: usize, const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+        // K > 0 fixes the depth at compile time (the generated, specialised kernels).
+        let k = if K > 0 { K } else { k };
         let mut t = [[_mm256_setzero_ps(); 2]; R];
         for kk in 0..k {
             let b0 = _mm256_loadu_ps(p.add(kk * NR));
@@ -77,13 +89,22 @@ pub mod avx2 {
     /// # Safety
     /// As [`super::scalar::kernel`]; the CPU has AVX2 and FMA.
     pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        kernel_k::<0>(k, a, lda, p, c, ldc, rows, cols, acc)
+    }
+
+    /// [`kernel`] with the depth fixed to `K` (`k` must equal it).
+    ///
+    /// # Safety
+    /// As [`kernel`].
+    pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        debug_assert!(K == 0 || k == K);
         match rows {
-            6 => tile::<6>(k, a, lda, p, c, ldc, cols, acc),
-            5 => tile::<5>(k, a, lda, p, c, ldc, cols, acc),
-            4 => tile::<4>(k, a, lda, p, c, ldc, cols, acc),
-            3 => tile::<3>(k, a, lda, p, c, ldc, cols, acc),
-            2 => tile::<2>(k, a, lda, p, c, ldc, cols, acc),
-            1 => tile::<1>(k, a, lda, p, c, ldc, cols, acc),
+            6 => tile::<6, K>(k, a, lda, p, c, ldc, cols, acc),
+            5 => tile::<5, K>(k, a, lda, p, c, ldc, cols, acc),
+            4 => tile::<4, K>(k, a, lda, p, c, ldc, cols, acc),
+            3 => tile::<3, K>(k, a, lda, p, c, ldc, cols, acc),
+            2 => tile::<2, K>(k, a, lda, p, c, ldc, cols, acc),
+            1 => tile::<1, K>(k, a, lda, p, c, ldc, cols, acc),
             _ => {}
         }
     }
@@ -97,7 +118,9 @@ pub mod avx512 {
     pub const NR: usize = 32;
 
     #[target_feature(enable = "avx512f")]
-    unsafe fn tile<const R: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+    unsafe fn tile<const R: usize, const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+        // K > 0 fixes the depth at compile time (the generated, specialised kernels).
+        let k = if K > 0 { K } else { k };
         let mut t = [[_mm512_setzero_ps(); 2]; R];
         for kk in 0..k {
             let b0 = _mm512_loadu_ps(p.add(kk * NR));
@@ -125,15 +148,24 @@ pub mod avx512 {
     /// # Safety
     /// As [`super::scalar::kernel`]; the CPU has AVX-512F.
     pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        kernel_k::<0>(k, a, lda, p, c, ldc, rows, cols, acc)
+    }
+
+    /// [`kernel`] with the depth fixed to `K` (`k` must equal it).
+    ///
+    /// # Safety
+    /// As [`kernel`].
+    pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        debug_assert!(K == 0 || k == K);
         match rows {
-            8 => tile::<8>(k, a, lda, p, c, ldc, cols, acc),
-            7 => tile::<7>(k, a, lda, p, c, ldc, cols, acc),
-            6 => tile::<6>(k, a, lda, p, c, ldc, cols, acc),
-            5 => tile::<5>(k, a, lda, p, c, ldc, cols, acc),
-            4 => tile::<4>(k, a, lda, p, c, ldc, cols, acc),
-            3 => tile::<3>(k, a, lda, p, c, ldc, cols, acc),
-            2 => tile::<2>(k, a, lda, p, c, ldc, cols, acc),
-            1 => tile::<1>(k, a, lda, p, c, ldc, cols, acc),
+            8 => tile::<8, K>(k, a, lda, p, c, ldc, cols, acc),
+            7 => tile::<7, K>(k, a, lda, p, c, ldc, cols, acc),
+            6 => tile::<6, K>(k, a, lda, p, c, ldc, cols, acc),
+            5 => tile::<5, K>(k, a, lda, p, c, ldc, cols, acc),
+            4 => tile::<4, K>(k, a, lda, p, c, ldc, cols, acc),
+            3 => tile::<3, K>(k, a, lda, p, c, ldc, cols, acc),
+            2 => tile::<2, K>(k, a, lda, p, c, ldc, cols, acc),
+            1 => tile::<1, K>(k, a, lda, p, c, ldc, cols, acc),
             _ => {}
         }
     }
