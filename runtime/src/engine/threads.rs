@@ -1,12 +1,41 @@
-//! Threading is the caller's choice: a thread count (0: all cores) or a rayon pool. Work
-//! is split into tasks whose results do not depend on which thread runs them, so outputs
-//! are bit-identical for any thread count.
+//! Threading is the caller's choice: a thread count (0: all cores). Work is split into
+//! tasks whose results do not depend on which thread runs them, so outputs are
+//! bit-identical for any thread count.
+//!
+//! The pool is a few lines of its own rather than rayon: dispatching a job allocates
+//! nothing (rayon's injector queue allocates a block every few dozen jobs), which the
+//! zero-allocation guarantee of steady-state inference needs. Workers take task indices
+//! from one atomic counter; the calling thread works too.
 
 use std::cell::UnsafeCell;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+type Job = *const (dyn Fn(usize, usize) + Sync);
+
+struct Shared {
+    /// The current job; written by the caller only while every worker is idle.
+    job: UnsafeCell<(Option<Job>, usize)>,
+    generation: AtomicUsize,
+    next: AtomicUsize,
+    done: AtomicUsize,
+    panicked: AtomicBool,
+    shutdown: AtomicBool,
+}
+
+// SAFETY: `job` is written only between generations (no worker reads it then) and the
+// closure it points at is `Sync`.
+unsafe impl Sync for Shared {}
+unsafe impl Send for Shared {}
 
 /// The threads an engine runs on.
 pub struct Threads {
-    pool: Option<rayon::ThreadPool>,
+    /// Serialises concurrent callers (an engine shared between threads).
+    busy: std::sync::Mutex<()>,
+    shared: Arc<Shared>,
+    workers: Vec<JoinHandle<()>>,
     n: usize,
 }
 
@@ -17,24 +46,27 @@ impl std::fmt::Debug for Threads {
 }
 
 impl Threads {
-    /// `n` threads; 0 means one per core.
+    /// `n` threads including the caller's; 0 means one per core.
     pub fn new(n: usize) -> Result<Threads, String> {
         let n = if n == 0 { std::thread::available_parallelism().map_or(1, |v| v.get()) } else { n };
-        if n == 1 {
-            return Ok(Threads { pool: None, n });
+        let shared = Arc::new(Shared {
+            job: UnsafeCell::new((None, 0)),
+            generation: AtomicUsize::new(0),
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+            shutdown: AtomicBool::new(false),
+        });
+        let mut workers = Vec::with_capacity(n.saturating_sub(1));
+        for slot in 1..n {
+            let sh = shared.clone();
+            let h = std::thread::Builder::new()
+                .name(format!("sam-{slot}"))
+                .spawn(move || worker(&sh, slot))
+                .map_err(|e| e.to_string())?;
+            workers.push(h);
         }
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .thread_name(|i| format!("sam-{i}"))
-            .build()
-            .map_err(|e| e.to_string())?;
-        Ok(Threads { pool: Some(pool), n })
-    }
-
-    /// Use a pool the caller owns.
-    pub fn from_pool(pool: rayon::ThreadPool) -> Threads {
-        let n = pool.current_num_threads();
-        Threads { pool: Some(pool), n }
+        Ok(Threads { busy: std::sync::Mutex::new(()), shared, workers, n })
     }
 
     pub fn count(&self) -> usize {
@@ -42,14 +74,99 @@ impl Threads {
     }
 
     /// Run `f(task, slot)` for every task in `0..tasks`; `slot < count()` identifies the
-    /// running thread (for per-thread scratch) and never two concurrent tasks at once.
+    /// running thread (for per-thread scratch), never two concurrent tasks at once.
     pub fn run(&self, tasks: usize, f: &(dyn Fn(usize, usize) + Sync)) {
-        match &self.pool {
-            Some(pool) if tasks > 1 => pool.install(|| {
-                use rayon::prelude::*;
-                (0..tasks).into_par_iter().for_each(|t| f(t, rayon::current_thread_index().unwrap_or(0)));
-            }),
-            _ => (0..tasks).for_each(|t| f(t, 0)),
+        if self.n == 1 || tasks <= 1 {
+            (0..tasks).for_each(|t| f(t, 0));
+            return;
+        }
+        let _busy = self.busy.lock().unwrap_or_else(|e| e.into_inner());
+        let sh = &*self.shared;
+        // SAFETY: every worker is idle (the previous run waited for all of them), and
+        // this run waits for all of them again before `f` goes out of scope.
+        unsafe {
+            let job: Job = std::mem::transmute::<&(dyn Fn(usize, usize) + Sync), Job>(f);
+            *sh.job.get() = (Some(job), tasks);
+        }
+        sh.next.store(0, Ordering::SeqCst);
+        sh.done.store(0, Ordering::SeqCst);
+        sh.generation.fetch_add(1, Ordering::SeqCst);
+        for w in &self.workers {
+            w.thread().unpark();
+        }
+        let mine = catch_unwind(AssertUnwindSafe(|| drain(sh, f, tasks, 0)));
+        let mut spins = 0u32;
+        while sh.done.load(Ordering::Acquire) < self.workers.len() {
+            spins += 1;
+            if spins < 1 << 12 {
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        // SAFETY: all workers are done with this job.
+        unsafe { *sh.job.get() = (None, 0) };
+        if let Err(p) = mine {
+            std::panic::resume_unwind(p);
+        }
+        if sh.panicked.swap(false, Ordering::SeqCst) {
+            panic!("a task panicked on a worker thread");
+        }
+    }
+}
+
+fn drain(sh: &Shared, f: &(dyn Fn(usize, usize) + Sync), tasks: usize, slot: usize) {
+    loop {
+        let t = sh.next.fetch_add(1, Ordering::AcqRel);
+        if t >= tasks {
+            break;
+        }
+        f(t, slot);
+    }
+}
+
+fn worker(sh: &Shared, slot: usize) {
+    let mut seen = 0;
+    loop {
+        let mut spins = 0u32;
+        loop {
+            let g = sh.generation.load(Ordering::Acquire);
+            if g != seen {
+                seen = g;
+                break;
+            }
+            spins += 1;
+            if spins < 1 << 14 {
+                std::hint::spin_loop();
+            } else {
+                std::thread::park();
+            }
+        }
+        if sh.shutdown.load(Ordering::Acquire) {
+            return;
+        }
+        // SAFETY: the caller set the job before bumping the generation and keeps it
+        // alive until this worker reports done.
+        let (job, tasks) = unsafe { *sh.job.get() };
+        if let Some(job) = job {
+            let f = unsafe { &*job };
+            if catch_unwind(AssertUnwindSafe(|| drain(sh, f, tasks, slot))).is_err() {
+                sh.panicked.store(true, Ordering::SeqCst);
+            }
+        }
+        sh.done.fetch_add(1, Ordering::AcqRel);
+    }
+}
+
+impl Drop for Threads {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::SeqCst);
+        self.shared.generation.fetch_add(1, Ordering::SeqCst);
+        for w in &self.workers {
+            w.thread().unpark();
+        }
+        for w in self.workers.drain(..) {
+            let _ = w.join();
         }
     }
 }

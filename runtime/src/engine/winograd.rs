@@ -17,6 +17,8 @@ pub struct Winograd {
     cin: usize,
     cout: usize,
     nr: usize,
+    /// A zero channel vector for the padding (allocated once, not per call).
+    zeros: Vec<f32>,
 }
 
 impl Winograd {
@@ -45,7 +47,7 @@ impl Winograd {
         for xi in 0..16 {
             pack_b(&mut packed[xi * plen..(xi + 1) * plen], &u[xi * cin * cout..], cin, cout, cout, nr);
         }
-        Winograd { packed, plen, cin, cout, nr }
+        Winograd { packed, plen, cin, cout, nr, zeros: vec![0.0; cin] }
     }
 
     /// Scratch floats per task.
@@ -72,14 +74,14 @@ impl Winograd {
         let (th_, tw) = (h / 2, w / 2);
         let tiles = th_ * tw;
         let yp = SyncPtr::new(y);
-        let zeros = vec![0f32; cin];
+        let zeros = &self.zeros;
         th.run(tiles.div_ceil(TILES), &|task, slot| {
             let (t0, t1) = (task * TILES, ((task + 1) * TILES).min(tiles));
             let p = t1 - t0;
             // SAFETY: one task per slot at a time.
             let buf = unsafe { scratch.get(slot) };
             let (v, m) = buf.split_at_mut(16 * TILES * cin);
-            (kern.wino_input)(x, h, w, cin, tw, t0, t1, &zeros, v);
+            (kern.wino_input)(x, h, w, cin, tw, t0, t1, zeros, v);
             for xi in 0..16 {
                 let panels = Panels::new(&self.packed[xi * self.plen..(xi + 1) * self.plen], cin, cout, self.nr);
                 kern.gemm.run(p, &v[xi * TILES * cin..], cin, panels, &mut m[xi * TILES * cout..], cout, false);

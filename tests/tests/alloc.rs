@@ -1,0 +1,63 @@
+//! Steady-state inference makes zero heap allocations: after the first call at a given
+//! size, `encode` and `match_batch` allocate nothing, on any thread (a counting global
+//! allocator sees every thread of this test binary).
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
+use sam_runtime::pipeline::{load_image, prepare};
+use sam_runtime::weights;
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        System.dealloc(p, l)
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        System.realloc(p, l, n)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn no_allocation_after_the_first_call() {
+    let spec = common::tiny_spec(192);
+    let w = weights::init(&spec, 2);
+    let load = |rel: &str| {
+        let img = load_image(common::data_dir().join(rel)).unwrap().crop_imm(100, 100, 320, 240);
+        prepare(&spec, &img, rel).unwrap()
+    };
+    let (s, t) = (load("homography/boat/1.png"), load("homography/boat/2.png"));
+    let q: Vec<[usize; 2]> = (0..100).map(|i| [(i * 13) % s.width, (i * 7) % s.height]).collect();
+    for threads in [1, 2] {
+        let eng = Engine::new(&spec, &w, &EngineOptions { threads, ..Default::default() }).unwrap();
+        let mut ws = eng.workspace();
+        let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
+        let mut out = BatchMatches::default();
+        let mut run = |es: &mut EncodedImage, et: &mut EncodedImage, out: &mut BatchMatches| {
+            eng.encode(&s, &mut ws, es).unwrap();
+            eng.encode(&t, &mut ws, et).unwrap();
+            eng.match_batch(&mut ws, es, et, &q, out, None).unwrap();
+            eng.match_batch(&mut ws, es, et, &q[..37], out, None).unwrap();
+        };
+        run(&mut es, &mut et, &mut out);
+        let first = out.clone();
+        let before = ALLOCS.load(Ordering::SeqCst);
+        run(&mut es, &mut et, &mut out);
+        let during = ALLOCS.load(Ordering::SeqCst) - before;
+        assert_eq!(during, 0, "{threads} threads: {during} allocations in steady state");
+        assert_eq!(out, first, "same inputs, same matches");
+    }
+}
