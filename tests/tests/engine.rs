@@ -13,9 +13,7 @@ use sam_runtime::reference::{self, Sam};
 use sam_runtime::weights;
 use sam_spec::Spec;
 
-/// Map values: f32 differences between fused kernels and candle (FMA, blocked sums).
-const MAP_TOL: f32 = 2e-3;
-const TOKEN_TOL: f32 = 1e-4;
+use common::tolerances::{MAP_ABS as MAP_TOL, TOKEN_ABS as TOKEN_TOL, WINDOW_TIE};
 
 fn prepared(spec: &Spec, rel: &str, crop: (u32, u32, u32, u32)) -> Prepared {
     let img = load_image(common::data_dir().join(rel)).unwrap().crop_imm(crop.0, crop.1, crop.2, crop.3);
@@ -78,7 +76,7 @@ fn check_against_reference(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u3
                     let best = wm.iter().cloned().fold(f32::MIN, f32::max);
                     let mut sorted = wm.clone();
                     sorted.sort_by(|a, b| b.partial_cmp(a).unwrap());
-                    assert!(best - sorted[1] < 1e-3, "{isa:?} query {i}: refined {er:?} vs {rr:?}");
+                    assert!(best - sorted[1] < WINDOW_TIE, "{isa:?} query {i}: refined {er:?} vs {rr:?}");
                 }
             }
         }
@@ -173,5 +171,57 @@ fn generated_attention_is_bit_identical_to_the_generic_kernel() {
             (gen::kernels(isa).attention)(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut b, &sc);
             assert_eq!(a, b, "{isa:?} {nq}x{nk}");
         }
+    }
+}
+
+#[test]
+fn engine_structured_kernels_keep_positional_halves_bit_identical() {
+    use sam_runtime::engine::ops::{self, AttnScratch};
+    use sam_runtime::engine::pack::SLinear;
+    use sam_runtime::engine::threads::{PerThread, Threads};
+    let spec = common::tiny_spec(128);
+    let w = weights::init(&spec, 13);
+    let (d, f, heads) = (spec.d_model(), spec.latent.mlp_hidden, spec.latent.heads);
+    let half = d / 2;
+    let mut rng = weights::SplitMix::new(77);
+    let n = 70;
+    let x: Vec<f32> = (0..n * d).map(|_| rng.normal() as f32).collect();
+    let mut x2 = x.clone();
+    for r in 0..n {
+        for v in &mut x2[r * d..r * d + half] {
+            *v = rng.normal() as f32;
+        }
+    }
+    let pos = |y: &[f32], width: usize| -> Vec<f32> { y.chunks(width).flat_map(|r| r[width / 2..].to_vec()).collect() };
+    for isa in Isa::available() {
+        let kern = isa.kernels().unwrap();
+        let th = Threads::new(2).unwrap();
+        let mask = &spec.structure.value;
+        for (name, out, inp) in [("latent.self.0.v", [half, half], [half, half]), ("latent.self.0.mlp.up", [f / 2, f / 2], [half, half])] {
+            let s = SLinear::load(&w, name, mask, out, inp, kern.gemm.nr);
+            let (mut a, mut b) = (vec![0.0; n * s.out], vec![0.0; n * s.out]);
+            ops::slinear(&kern, &th, &s, &x, n, &mut a);
+            ops::slinear(&kern, &th, &s, &x2, n, &mut b);
+            assert_eq!(pos(&a, s.out), pos(&b, s.out), "{isa:?} {name}");
+            assert_ne!(a, b, "{isa:?} {name}: the visual halves should differ");
+        }
+        // Attention with the coefficients held (same queries and keys), values differing
+        // only in their visual halves: positional outputs are bit-identical.
+        let (kl, vl) = ops::heads_len(&kern, n, d, heads);
+        let (mut kp, mut vp, mut vp2) = (vec![0.0; kl], vec![0.0; vl], vec![0.0; vl]);
+        ops::pack_heads(&kern, &th, &x, &x, n, d, heads, &mut kp, &mut vp);
+        ops::pack_heads(&kern, &th, &x, &x2, n, d, heads, &mut kp, &mut vp2);
+        let sc = PerThread::new(2, || AttnScratch::new(d / heads));
+        let (mut a, mut b) = (vec![0.0; n * d], vec![0.0; n * d]);
+        ops::attention(&kern, &th, &x, n, d, heads, &kp, &vp, n, &mut a, &sc);
+        ops::attention(&kern, &th, &x, n, d, heads, &kp, &vp2, n, &mut b, &sc);
+        assert_eq!(pos(&a, d), pos(&b, d), "{isa:?} attention");
+        assert_ne!(a, b);
+        // Split norm.
+        let norm = sam_runtime::engine::pack::NormW::load(&w, "latent.self.0.norm1", spec.structure.norm);
+        let (mut a, mut b) = (x.clone(), x2.clone());
+        ops::norm_rows(&kern, &norm, &mut a, d, 1e-5);
+        ops::norm_rows(&kern, &norm, &mut b, d, 1e-5);
+        assert_eq!(pos(&a, d), pos(&b, d), "{isa:?} norm");
     }
 }

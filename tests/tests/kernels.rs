@@ -2,6 +2,9 @@
 //! sizes not divisible by the tiles, K past one K block) for every ISA this CPU runs, and
 //! the elementwise SIMD paths bit-exact against the scalar oracle.
 
+mod common;
+
+use common::tolerances::{EXP_REL, GELU_ABS, GEMM_REL_PER_SQRT_K};
 use proptest::prelude::*;
 use sam_runtime::kernels::{pack_b, pack_b_transposed, packed_len, Isa, Panels};
 use sam_runtime::weights::SplitMix;
@@ -23,7 +26,8 @@ fn reference(m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
     c
 }
 
-fn check_gemm(isa: Isa, m: usize, n: usize, k: usize, seed: u64) {
+/// Returns the worst error seen, in units of the tolerance's scale.
+fn check_gemm(isa: Isa, m: usize, n: usize, k: usize, seed: u64) -> f64 {
     let kern = isa.kernels().unwrap();
     let g = kern.gemm;
     let a = random(m * k, seed);
@@ -41,10 +45,13 @@ fn check_gemm(isa: Isa, m: usize, n: usize, k: usize, seed: u64) {
     let mut c = vec![7.0f32; m * ldc];
     g.run(m, &a, k, panels, &mut c, ldc, false);
     let want = reference(m, n, k, &a, &b);
-    let tol = 1e-5 * (k as f64).sqrt().max(1.0) * 4.0;
+    let scale = (k as f64).sqrt().max(1.0);
+    let tol = GEMM_REL_PER_SQRT_K * scale;
+    let mut worst = 0f64;
     for i in 0..m {
         for j in 0..n {
             let (got, w) = (c[i * ldc + j] as f64, want[i * n + j]);
+            worst = worst.max((got - w).abs() / (1.0 + w.abs()) / scale);
             assert!((got - w).abs() <= tol * (1.0 + w.abs()), "{isa:?} {m}x{n}x{k} at ({i},{j}): {got} vs {w}");
         }
         assert!(c[i * ldc + n..i * ldc + ldc].iter().all(|&v| v == 7.0), "{isa:?} wrote past n");
@@ -57,6 +64,7 @@ fn check_gemm(isa: Isa, m: usize, n: usize, k: usize, seed: u64) {
             assert!((got - w).abs() <= 2.0 * tol * (1.0 + w.abs()), "{isa:?} accumulate {m}x{n}x{k}");
         }
     }
+    worst
 }
 
 #[test]
@@ -66,10 +74,33 @@ fn gemm_edge_shapes_on_every_isa() {
         (97, 65, 257), (100, 31, 513), (1, 1024, 256), (200, 256, 128), (5, 0, 3), (0, 5, 3), (3, 5, 0),
     ];
     for isa in Isa::available() {
+        let mut worst = 0f64;
         for (i, &(m, n, k)) in shapes.iter().enumerate() {
-            check_gemm(isa, m, n, k, i as u64);
+            worst = worst.max(check_gemm(isa, m, n, k, i as u64));
         }
+        eprintln!("{isa:?}: worst GEMM error {worst:.2e} (relative to 1+|c|, per sqrt(k))");
     }
+}
+
+#[test]
+fn exp_and_gelu_worst_errors_on_a_sweep() {
+    let oracle = Isa::Scalar.kernels().unwrap();
+    let (mut we, mut wg) = (0f64, 0f64);
+    for i in 0..=200_000 {
+        let x = -87.0 + 175.0 * i as f32 / 200_000.0;
+        let mut v = [x];
+        (oracle.exp_sub_sum)(&mut v, 0.0);
+        let e = (x as f64).exp();
+        we = we.max(((v[0] as f64 - e) / e).abs());
+        let xg = x / 8.0;
+        let mut g = [xg];
+        (oracle.gelu)(&mut g);
+        let xd = xg as f64;
+        let want = 0.5 * xd * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
+        wg = wg.max((g[0] as f64 - want).abs() / (1.0 + want.abs()));
+    }
+    eprintln!("worst exp relative error {we:.2e}, worst GELU error {wg:.2e}");
+    assert!(we < EXP_REL && wg < GELU_ABS);
 }
 
 proptest! {
@@ -111,11 +142,11 @@ proptest! {
         let oracle = Isa::Scalar.kernels().unwrap();
         let mut v = [x];
         (oracle.exp_sub_sum)(&mut v, 0.0);
-        prop_assert!(((v[0] as f64 - (x as f64).exp()) / (x as f64).exp()).abs() < 5e-7, "exp({}) = {}", x, v[0]);
+        prop_assert!(((v[0] as f64 - (x as f64).exp()) / (x as f64).exp()).abs() < EXP_REL, "exp({}) = {}", x, v[0]);
         let mut g = [x / 8.0];
         (oracle.gelu)(&mut g);
         let xd = (x / 8.0) as f64;
         let want = 0.5 * xd * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
-        prop_assert!((g[0] as f64 - want).abs() < 2e-6 * (1.0 + want.abs()), "gelu({}) = {} vs {}", xd, g[0], want);
+        prop_assert!((g[0] as f64 - want).abs() < GELU_ABS * (1.0 + want.abs()), "gelu({}) = {} vs {}", xd, g[0], want);
     }
 }
