@@ -24,6 +24,8 @@ pub mod kernels;
 pub mod pipeline;
 #[cfg(feature = "reference")]
 pub mod reference;
+#[cfg(feature = "train")]
+pub mod train;
 pub mod weights;
 
 pub use sam_spec as spec;

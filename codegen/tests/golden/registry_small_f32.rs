@@ -11,7 +11,6 @@
 ///   3. output cross-attention: the target tokens read the latents (no MLP, no residual)
 ///   4. correlation fused with the row argmax: 16 queries x target tokens
 ///   5. refinement: 11x11 window on 32-channel FPN features
-
 #[allow(non_snake_case, clippy::too_many_arguments)]
 pub mod small_f32 {
     use crate::engine::ops::{self, AttnScratch, Const};

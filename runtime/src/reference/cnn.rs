@@ -1,17 +1,33 @@
 //! The CNNs: backbone (ResNet-style stages) and the refinement CNN with its FPN.
 
+use std::cell::RefCell;
+
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use sam_spec::{Cnn as CnnSpec, Stage};
 
 const BN_EPS: f64 = 1e-5;
 
-/// conv (no bias) → BatchNorm with running statistics. ReLU is the caller's.
+/// Batch statistics seen in training mode: `(batch norm prefix, mean, variance)`, for the
+/// trainer to fold into the running statistics after the step.
+pub type BnUpdates = RefCell<Vec<(String, Tensor, Tensor)>>;
+
+/// How BatchNorm normalises: with its running statistics, or (training) with the batch's.
+#[derive(Clone, Copy)]
+pub enum Mode<'a> {
+    Eval,
+    Train(&'a BnUpdates),
+}
+
+/// conv (no bias) → BatchNorm. ReLU is the caller's.
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     weight: Tensor,
     scale: Tensor,
     shift: Tensor,
+    gamma: Tensor,
+    beta: Tensor,
+    bn_name: String,
     stride: usize,
     padding: usize,
 }
@@ -25,15 +41,45 @@ impl ConvBn {
         let mean = bn.get(cout, "running_mean")?;
         let var = bn.get(cout, "running_var")?;
         // Inference BatchNorm is an affine map per channel: y = x * scale + shift.
-        let scale = (gamma / (var + BN_EPS)?.sqrt()?)?;
-        let shift = (beta - (&mean * &scale)?)?;
+        let scale = (&gamma / (var + BN_EPS)?.sqrt()?)?;
+        let shift = (&beta - (&mean * &scale)?)?;
         let c = (1, cout, 1, 1);
-        Ok(Self { weight, scale: scale.reshape(c)?, shift: shift.reshape(c)?, stride, padding: k / 2 })
+        Ok(Self {
+            weight,
+            scale: scale.reshape(c)?,
+            shift: shift.reshape(c)?,
+            gamma: gamma.reshape(c)?,
+            beta: beta.reshape(c)?,
+            bn_name: bn.prefix(),
+            stride,
+            padding: k / 2,
+        })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_mode(x, Mode::Eval)
+    }
+
+    pub fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-        y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
+        match mode {
+            Mode::Eval => y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift),
+            Mode::Train(updates) => {
+                let mean = y.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+                let centred = y.broadcast_sub(&mean)?;
+                let var = centred.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+                let n = (y.elem_count() / y.dim(1)?) as f64;
+                updates.borrow_mut().push((
+                    self.bn_name.clone(),
+                    mean.flatten_all()?.detach(),
+                    (var.flatten_all()? * (n / (n - 1.0).max(1.0)))?.detach(),
+                ));
+                centred
+                    .broadcast_div(&(var + BN_EPS)?.sqrt()?)?
+                    .broadcast_mul(&self.gamma)?
+                    .broadcast_add(&self.beta)
+            }
+        }
     }
 }
 
@@ -58,11 +104,11 @@ impl BasicBlock {
         Ok(Self { conv1, conv2, downsample, relu })
     }
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward(x)?.relu()?;
-        let y = self.conv2.forward(&y)?;
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let y = self.conv1.forward_mode(x, mode)?.relu()?;
+        let y = self.conv2.forward_mode(&y, mode)?;
         let short = match &self.downsample {
-            Some(d) => d.forward(x)?,
+            Some(d) => d.forward_mode(x, mode)?,
             None => x.clone(),
         };
         let y = (y + short)?;
@@ -119,12 +165,16 @@ impl Cnn {
 
     /// Every stage's output, in order.
     pub fn forward_taps(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        self.forward_taps_mode(x, Mode::Eval)
+    }
+
+    pub fn forward_taps_mode(&self, x: &Tensor, mode: Mode) -> Result<Vec<Tensor>> {
         let mut taps = Vec::with_capacity(self.layers.len());
         let mut x = x.clone();
         for layer in &self.layers {
             x = match layer {
                 Layer::Conv { conv, relu } => {
-                    let y = conv.forward(&x)?;
+                    let y = conv.forward_mode(&x, mode)?;
                     if *relu {
                         y.relu()?
                     } else {
@@ -134,7 +184,7 @@ impl Cnn {
                 Layer::Residual(blocks) => {
                     let mut y = x;
                     for b in blocks {
-                        y = b.forward(&y)?;
+                        y = b.forward(&y, mode)?;
                     }
                     y
                 }
@@ -144,8 +194,8 @@ impl Cnn {
         Ok(taps)
     }
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut taps = self.forward_taps(x)?;
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let mut taps = self.forward_taps_mode(x, mode)?;
         Ok(taps.pop().expect("validated spec has stages"))
     }
 }

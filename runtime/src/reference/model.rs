@@ -5,7 +5,7 @@ use candle_nn::{Linear, VarBuilder};
 use sam_spec::{Layout, Spec, TOKEN_STRIDE};
 
 use super::attention::AttentionBlock;
-use super::cnn::{Cnn, Fpn};
+use super::cnn::{Cnn, Fpn, Mode};
 
 /// Pixel position (network input pixels) of token cell `(row, col)`: its centre.
 pub fn cell_centre(row: usize, col: usize) -> [f32; 2] {
@@ -228,9 +228,9 @@ impl Refiner {
         })
     }
 
-    pub fn features(&self, image: &Tensor) -> Result<Tensor> {
+    pub fn features(&self, image: &Tensor, mode: Mode) -> Result<Tensor> {
         let (_, _, h, w) = image.dims4()?;
-        let taps = self.cnn.forward_taps(image)?;
+        let taps = self.cnn.forward_taps_mode(image, mode)?;
         self.fpn.forward(&taps, h, w)
     }
 
@@ -328,15 +328,25 @@ impl Sam {
         Tensor::from_slice(data, (1, channels, height, width), &self.device)
     }
 
+    pub fn refiner(&self) -> Option<&Refiner> {
+        self.refiner.as_ref()
+    }
+
     /// Everything that depends on one image only.
     pub fn encode(&self, image: &Tensor) -> Result<Encoded> {
+        self.encode_mode(image, Mode::Eval, true)
+    }
+
+    /// [`encode`](Self::encode) with a BatchNorm mode; `refine: false` skips the
+    /// refinement CNN (training the matcher does not need it).
+    pub fn encode_mode(&self, image: &Tensor, mode: Mode, refine: bool) -> Result<Encoded> {
         let (_, c, height, width) = image.dims4()?;
         let div = self.spec.input.divisible_by;
         if c != self.spec.input.color.channels() || height % div != 0 || width % div != 0 {
             bail!("image tensor {c}x{height}x{width} does not fit the spec (channels {}, sides divisible by {div})",
                 self.spec.input.color.channels());
         }
-        let features = self.backbone.forward(image)?;
+        let features = self.backbone.forward(image, mode)?;
         let (_, cv, h, w) = features.dims4()?;
         let grid = PositionalEncoding::grid(h, w, width, height, &self.device)?;
         let positional = self.positional.forward(&grid)?;
@@ -346,9 +356,9 @@ impl Sam {
             Layout::Add => (visual + &positional)?,
         }
         .contiguous()?;
-        let refinement = match &self.refiner {
-            Some(r) => Some(r.features(image)?),
-            None => None,
+        let refinement = match (&self.refiner, refine) {
+            (Some(r), true) => Some(r.features(image, mode)?),
+            _ => None,
         };
         Ok(Encoded { width, height, features, positional, tokens, refinement })
     }

@@ -1,0 +1,270 @@
+//! Synthetic training pairs: a crop of a real photograph and a random homography of it,
+//! with photometric changes; ground truth from the homography. Deterministic for a seed.
+//! Photographs come from `scripts/fetch-photos.sh` (Debian wallpaper packages), never
+//! from the evaluation data.
+
+use std::path::Path;
+
+use image::RgbImage;
+use sam_spec::{Color, Spec};
+
+use crate::weights::SplitMix;
+
+/// The photographs, downsized once (longer side at most 800).
+pub struct Photos {
+    pub images: Vec<RgbImage>,
+}
+
+impl Photos {
+    /// Every readable jpg/jpeg/png/webp under `dir`, recursively.
+    pub fn load_dir(dir: &Path) -> Result<Photos, String> {
+        let mut files = Vec::new();
+        collect(dir, &mut files).map_err(|e| format!("cannot read photo folder {}: {e}", dir.display()))?;
+        files.sort();
+        let mut images = Vec::new();
+        for f in &files {
+            let Ok(img) = crate::pipeline::load_image(f) else { continue };
+            let (w, h) = (img.width(), img.height());
+            if w.min(h) < 200 {
+                continue;
+            }
+            let s = 800.0 / w.max(h) as f64;
+            let img = if s < 1.0 {
+                img.resize((w as f64 * s) as u32, (h as f64 * s) as u32, image::imageops::FilterType::Triangle)
+            } else {
+                img
+            };
+            images.push(img.to_rgb8());
+        }
+        if images.is_empty() {
+            return Err(format!("no usable photographs (jpg, png, webp, at least 200 px) under {}", dir.display()));
+        }
+        Ok(Photos { images })
+    }
+}
+
+fn collect(dir: &Path, out: &mut Vec<std::path::PathBuf>) -> std::io::Result<()> {
+    for e in std::fs::read_dir(dir)? {
+        let p = e?.path();
+        if p.is_dir() {
+            collect(&p, out)?;
+        } else if let Some(ext) = p.extension().and_then(|e| e.to_str()) {
+            if ["jpg", "jpeg", "png", "webp"].contains(&ext.to_ascii_lowercase().as_str()) {
+                out.push(p);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// One training pair at the network's input size.
+#[derive(Debug, Clone)]
+pub struct Pair {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    /// Normalised planes `[C, H, W]`.
+    pub source: Vec<f32>,
+    pub target: Vec<f32>,
+    /// Query pixels in the source and their ground truth in the target (pixels).
+    pub queries: Vec<[usize; 2]>,
+    pub truth: Vec<[f32; 2]>,
+}
+
+/// 3×3 homography, row-major, `x' ~ H x`.
+pub type Homography = [f64; 9];
+
+pub fn apply(h: &Homography, x: f64, y: f64) -> Option<(f64, f64)> {
+    let w = h[6] * x + h[7] * y + h[8];
+    if w.abs() < 1e-12 {
+        return None;
+    }
+    Some(((h[0] * x + h[1] * y + h[2]) / w, (h[3] * x + h[4] * y + h[5]) / w))
+}
+
+/// The homography taking the four `from` points to the four `to` points (DLT with h33 = 1).
+pub fn from_points(from: &[(f64, f64); 4], to: &[(f64, f64); 4]) -> Option<Homography> {
+    let mut a = [[0f64; 9]; 8];
+    for i in 0..4 {
+        let ((x, y), (u, v)) = (from[i], to[i]);
+        a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
+        a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+    }
+    // Gaussian elimination with partial pivoting on the 8×8 system.
+    for c in 0..8 {
+        let p = (c..8).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
+        if a[p][c].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(c, p);
+        for r in 0..8 {
+            if r != c {
+                let f = a[r][c] / a[c][c];
+                for k in c..9 {
+                    a[r][k] -= f * a[c][k];
+                }
+            }
+        }
+    }
+    let mut h = [0f64; 9];
+    for i in 0..8 {
+        h[i] = a[i][8] / a[i][i];
+    }
+    h[8] = 1.0;
+    Some(h)
+}
+
+pub fn invert(h: &Homography) -> Option<Homography> {
+    let m = h;
+    let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6]);
+    if det.abs() < 1e-15 {
+        return None;
+    }
+    let inv = [
+        m[4] * m[8] - m[5] * m[7],
+        m[2] * m[7] - m[1] * m[8],
+        m[1] * m[5] - m[2] * m[4],
+        m[5] * m[6] - m[3] * m[8],
+        m[0] * m[8] - m[2] * m[6],
+        m[2] * m[3] - m[0] * m[5],
+        m[3] * m[7] - m[4] * m[6],
+        m[1] * m[6] - m[0] * m[7],
+        m[0] * m[4] - m[1] * m[3],
+    ];
+    Some(inv.map(|v| v / det))
+}
+
+fn sample(img: &RgbImage, x: f64, y: f64) -> Option<[f32; 3]> {
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    if x < 0.0 || y < 0.0 || x > w - 1.0 || y > h - 1.0 {
+        return None;
+    }
+    let (x0, y0) = (x.floor() as u32, y.floor() as u32);
+    let (x1, y1) = ((x0 + 1).min(img.width() - 1), (y0 + 1).min(img.height() - 1));
+    let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+    let p = |xx, yy| img.get_pixel(xx, yy).0;
+    let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
+    let mut out = [0f32; 3];
+    for k in 0..3 {
+        let top = a[k] as f32 * (1.0 - fx) + b[k] as f32 * fx;
+        let bot = c[k] as f32 * (1.0 - fx) + d[k] as f32 * fx;
+        out[k] = top * (1.0 - fy) + bot * fy;
+    }
+    Some(out)
+}
+
+/// Render `width × height` pixels through `to_photo` (network pixel → photo pixel), with
+/// photometric changes, into normalised planes.
+fn render(spec: &Spec, img: &RgbImage, to_photo: &Homography, width: usize, height: usize, rng: &mut SplitMix, strong: bool) -> Vec<f32> {
+    let contrast = 1.0 + (rng.uniform() - 0.5) * if strong { 0.6 } else { 0.2 };
+    let bright = (rng.uniform() - 0.5) * if strong { 60.0 } else { 20.0 };
+    let noise = if strong { rng.uniform() * 8.0 } else { rng.uniform() * 2.0 };
+    let blur = strong && rng.uniform() < 0.3;
+    let mut rgb = vec![[0f32; 3]; width * height];
+    for y in 0..height {
+        for x in 0..width {
+            let (px, py) = apply(to_photo, x as f64, y as f64).unwrap_or((-1.0, -1.0));
+            let v = sample(img, px, py).unwrap_or([0.0; 3]);
+            rgb[y * width + x] = v.map(|c| ((c - 128.0) * contrast as f32 + 128.0 + bright as f32).clamp(0.0, 255.0));
+        }
+    }
+    if blur {
+        let src = rgb.clone();
+        for y in 1..height.saturating_sub(1) {
+            for x in 1..width.saturating_sub(1) {
+                let mut s = [0f32; 3];
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        let p = src[(y + dy - 1) * width + x + dx - 1];
+                        for k in 0..3 {
+                            s[k] += p[k] / 9.0;
+                        }
+                    }
+                }
+                rgb[y * width + x] = s;
+            }
+        }
+    }
+    let inp = &spec.input;
+    let channels = inp.color.channels();
+    let mut out = vec![0f32; channels * width * height];
+    for (i, p) in rgb.iter().enumerate() {
+        let n = (rng.normal() * noise) as f32;
+        let vals: Vec<f32> = match inp.color {
+            Color::Grey => vec![0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2]],
+            Color::Rgb => p.to_vec(),
+        };
+        for (c, v) in vals.iter().enumerate() {
+            let v = (v + n).clamp(0.0, 255.0) as f64;
+            out[c * width * height + i] = ((v * inp.scale - inp.mean[c]) / inp.std[c]) as f32;
+        }
+    }
+    out
+}
+
+/// A random pair with at most `queries` queries (at least a quarter of them valid).
+pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, seed: u64) -> Pair {
+    let mut rng = SplitMix::new(seed);
+    loop {
+        let img = &photos.images[(rng.next_u64() % photos.images.len() as u64) as usize];
+        let (pw, ph) = (img.width() as f64, img.height() as f64);
+        // Source: an axis-aligned crop at a random scale.
+        let s = (0.6 + rng.uniform() * 1.2).min(pw / width as f64).min(ph / height as f64);
+        let (cw, ch) = (width as f64 * s, height as f64 * s);
+        let (ox, oy) = (rng.uniform() * (pw - cw), rng.uniform() * (ph - ch));
+        let src_h: Homography = [s, 0.0, ox, 0.0, s, oy, 0.0, 0.0, 1.0];
+        // Target: the crop's corners moved, rotated and rescaled about its centre.
+        let (cx, cy) = (ox + cw / 2.0, oy + ch / 2.0);
+        let ang = (rng.uniform() - 0.5) * 0.8;
+        let sc = 0.75 + rng.uniform() * 0.6;
+        let corners = [(0.0, 0.0), (width as f64, 0.0), (width as f64, height as f64), (0.0, height as f64)];
+        let mut photo_pts = [(0.0, 0.0); 4];
+        for (i, &(x, y)) in corners.iter().enumerate() {
+            let (px, py) = (ox + x * s - cx, oy + y * s - cy);
+            let (jx, jy) = ((rng.uniform() - 0.5) * 0.3 * cw, (rng.uniform() - 0.5) * 0.3 * ch);
+            let (rx, ry) = (ang.cos() * px - ang.sin() * py, ang.sin() * px + ang.cos() * py);
+            photo_pts[i] = (cx + sc * rx + jx, cy + sc * ry + jy);
+        }
+        let Some(tgt_h) = from_points(&corners, &photo_pts) else { continue };
+        let Some(photo_to_tgt) = invert(&tgt_h) else { continue };
+        let source = render(spec, img, &src_h, width, height, &mut rng, false);
+        let target = render(spec, img, &tgt_h, width, height, &mut rng, true);
+        let mut qs = Vec::with_capacity(queries);
+        let mut truth = Vec::with_capacity(queries);
+        for _ in 0..queries * 4 {
+            if qs.len() == queries {
+                break;
+            }
+            let (x, y) = ((rng.next_u64() % width as u64) as usize, (rng.next_u64() % height as u64) as usize);
+            let (px, py) = apply(&src_h, x as f64, y as f64).unwrap();
+            if let Some((u, v)) = apply(&photo_to_tgt, px, py) {
+                if u >= 0.0 && v >= 0.0 && u <= width as f64 - 1.0 && v <= height as f64 - 1.0 {
+                    qs.push([x, y]);
+                    truth.push([u as f32, v as f32]);
+                }
+            }
+        }
+        if qs.len() >= queries / 4 {
+            return Pair { width, height, channels: spec.input.color.channels(), source, target, queries: qs, truth };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn homography_from_points_maps_the_points() {
+        let from = [(0.0, 0.0), (10.0, 0.0), (10.0, 8.0), (0.0, 8.0)];
+        let to = [(1.0, 2.0), (12.0, 1.0), (13.0, 11.0), (0.5, 9.0)];
+        let h = from_points(&from, &to).unwrap();
+        for (f, t) in from.iter().zip(&to) {
+            let (u, v) = apply(&h, f.0, f.1).unwrap();
+            assert!((u - t.0).abs() < 1e-9 && (v - t.1).abs() < 1e-9);
+        }
+        let inv = invert(&h).unwrap();
+        let (x, y) = apply(&inv, to[2].0, to[2].1).unwrap();
+        assert!((x - 10.0).abs() < 1e-9 && (y - 8.0).abs() < 1e-9);
+    }
+}

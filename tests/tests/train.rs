@@ -1,0 +1,75 @@
+//! Training: one optimiser step lowers the loss on a fixed pair, every trained parameter
+//! receives a gradient (the step fails otherwise), and a resumed run gives the same next
+//! loss as one that never stopped. Photographs are procedural here: tests never train on
+//! evaluation data.
+
+mod common;
+
+use image::{Rgb, RgbImage};
+use sam_runtime::reference::BnUpdates;
+use sam_runtime::train::synth::Photos;
+use sam_runtime::train::{Config, Phase, Trainer};
+use sam_runtime::weights::SplitMix;
+
+/// A textured procedural "photograph": sums of random sinusoids plus noise.
+fn photos() -> Photos {
+    let mut rng = SplitMix::new(4);
+    let waves: Vec<(f64, f64, f64, f64)> =
+        (0..12).map(|_| (rng.uniform() * 0.3, rng.uniform() * 0.3, rng.uniform() * 6.0, 20.0 + rng.uniform() * 30.0)).collect();
+    let img = RgbImage::from_fn(400, 300, |x, y| {
+        let v: f64 = waves.iter().map(|&(a, b, p, amp)| amp * ((a * x as f64 + b * y as f64) + p).sin()).sum();
+        let n = ((x * 7919 + y * 104_729) % 31) as f64;
+        let g = (128.0 + v + n).clamp(0.0, 255.0) as u8;
+        Rgb([g, g.wrapping_add(20), 255 - g])
+    });
+    Photos { images: vec![img] }
+}
+
+fn config(phase: Phase) -> Config {
+    let mut c = Config::new(phase);
+    c.width = 64;
+    c.height = 48;
+    c.queries = 64;
+    c.warmup = 2;
+    c
+}
+
+#[test]
+fn one_step_lowers_the_loss_on_a_fixed_pair() {
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    for phase in [Phase::Refine, Phase::Match] {
+        let mut cfg = config(phase);
+        cfg.lr = 1e-3;
+        cfg.warmup = 1;
+        let mut tr = Trainer::new(&spec, cfg, None).unwrap();
+        let pair = tr.pair(&photos, 0);
+        let before = tr.step_on(&pair).unwrap();
+        let after = tr.loss(&pair, &BnUpdates::default()).unwrap().to_scalar::<f32>().unwrap();
+        assert!(after < before, "{phase:?}: loss {before} -> {after}");
+    }
+}
+
+#[test]
+fn resuming_gives_the_same_next_loss() {
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    let dir = std::env::temp_dir().join(format!("sam-train-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ckpt = dir.join("match.ckpt.safetensors");
+    let mut a = Trainer::new(&spec, config(Phase::Match), None).unwrap();
+    for _ in 0..3 {
+        a.train_step(&photos).unwrap();
+    }
+    a.save_checkpoint(&ckpt).unwrap();
+    let next_a = a.train_step(&photos).unwrap();
+    let mut b = Trainer::resume(&spec, config(Phase::Match), &ckpt).unwrap();
+    assert_eq!(b.step, 3);
+    let next_b = b.train_step(&photos).unwrap();
+    assert_eq!(next_a, next_b);
+    // The weights after that step agree too.
+    assert_eq!(a.weights().unwrap(), b.weights().unwrap());
+    // A checkpoint of the other phase is refused.
+    assert!(Trainer::resume(&spec, config(Phase::Refine), &ckpt).is_err());
+    std::fs::remove_dir_all(&dir).ok();
+}
