@@ -27,7 +27,18 @@ fn main() {
             specs.push(spec);
         }
     }
-    let code = sam_codegen::generate(&specs, sam_codegen::DType::F32);
+    let mut code = sam_codegen::generate(&specs, sam_codegen::DType::F32);
+    // The default model: trained weights shipped in models/ (issue 6), if present.
+    let model = root.join("models/sam-tiny.safetensors");
+    println!("cargo:rerun-if-changed={}", model.display());
+    code.push_str(&if model.exists() {
+        format!(
+            "\n/// The shipped default model.\npub const DEFAULT_MODEL: Option<(&str, &[u8])> = Some((\"sam-tiny\", include_bytes!({:?})));\n",
+            model.canonicalize().unwrap().display().to_string()
+        )
+    } else {
+        "\n/// No default model in this build (models/sam-tiny.safetensors is absent).\npub const DEFAULT_MODEL: Option<(&str, &[u8])> = None;\n".to_string()
+    });
     let out = Path::new(&std::env::var("OUT_DIR").unwrap()).join("compiled.rs");
     std::fs::write(&out, code).unwrap();
 }

@@ -26,6 +26,7 @@ pub mod pipeline;
 pub mod reference;
 #[cfg(feature = "train")]
 pub mod train;
+pub mod viz;
 pub mod weights;
 
 pub use sam_spec as spec;

@@ -35,3 +35,51 @@ fn spec_check_rejects_a_broken_spec_in_one_line() {
     assert!(!ok && stderr.contains("/nonexistent/spec.toml"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+fn data_dir() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data")
+}
+
+#[test]
+fn cli_match_writes_json_csv_and_a_figure() {
+    let spec = sam_spec::Spec::from_toml_str(&include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 256")).unwrap();
+    let dir = std::env::temp_dir().join(format!("sam-cli-match-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let wpath = dir.join("w.safetensors");
+    sam_runtime::weights::init(&spec, 3).save("sam-tiny", &wpath).unwrap();
+    let spath = dir.join("spec.toml");
+    std::fs::write(&spath, include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 256")).unwrap();
+    let (a, b) = (data_dir().join("homography/graf/1.png"), data_dir().join("homography/graf/2.png"));
+    let run = |extra: &[&str]| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_sam"));
+        c.arg("match").arg(&a).arg(&b).arg("--weights").arg(&wpath).arg("--spec").arg(&spath).args(extra);
+        c.output().unwrap()
+    };
+    let json = dir.join("m.json");
+    let out = run(&["--out", json.to_str().unwrap(), "--mnn", "--viz", dir.join("m.png").to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let list = v.as_array().unwrap();
+    assert_eq!(list.len(), 32 * 25);
+    for key in ["source", "target", "coarse", "score", "mutual"] {
+        assert!(list[0].get(key).is_some(), "JSON lacks {key}");
+    }
+    assert!(image::open(dir.join("m.png")).is_ok());
+    let csv = dir.join("m.csv");
+    let q = dir.join("q.txt");
+    std::fs::write(&q, "x,y\n10,20\n100.5,200\n").unwrap();
+    let out = run(&["--queries", q.to_str().unwrap(), "--out", csv.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().next(), Some("x_source,y_source,x_target,y_target,score"));
+    assert_eq!(text.lines().count(), 3);
+    // Errors: one line, non-zero exit, naming the problem.
+    std::fs::write(&q, "x,y\n10,20\n5000,5\n").unwrap();
+    let out = run(&["--queries", q.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.trim().lines().count() == 1 && err.contains("outside"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_sam")).args(["match", "/no/such.png", a.to_str().unwrap(), "--weights"]).arg(&wpath).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("/no/such.png"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

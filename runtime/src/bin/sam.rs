@@ -22,6 +22,39 @@ enum Command {
     },
     /// Train with candle autograd on synthetic pairs from photographs.
     Train(TrainArgs),
+    /// Match two images: query points (a grid or a file) in the source, their
+    /// correspondents in the target.
+    Match(MatchArgs),
+}
+
+#[derive(clap::Args)]
+struct MatchArgs {
+    source: PathBuf,
+    target: PathBuf,
+    /// Queries on the stride grid (stride·c, stride·r) of the network-resolution source.
+    #[arg(long, default_value_t = 8, conflicts_with = "queries")]
+    grid: usize,
+    /// Queries from a file: one `x,y` per line (source pixels; a header line is allowed).
+    #[arg(long)]
+    queries: Option<PathBuf>,
+    /// Write the matches: `.json` or `.csv` (default: JSON on standard output).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Draw the matches into a PNG.
+    #[arg(long)]
+    viz: Option<PathBuf>,
+    /// Mutual nearest-neighbour check (5 px).
+    #[arg(long)]
+    mnn: bool,
+    /// Weights (safetensors); default: the model compiled into the binary.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// The spec of --weights (a file or a shipped name); default: sam-tiny.
+    #[arg(long)]
+    spec: Option<String>,
+    /// Threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
 }
 
 #[derive(clap::Args)]
@@ -166,6 +199,97 @@ fn train(a: TrainArgs) -> Result<(), String> {
     save(&tr, &rows)
 }
 
+fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let parsed: Option<Vec<f32>> = line.split(|c| c == ',' || c == ' ' || c == '\t').filter(|s| !s.is_empty()).map(|s| s.parse().ok()).collect();
+        match parsed.as_deref() {
+            Some([x, y]) => out.push([*x, *y]),
+            _ if i == 0 => continue, // a header
+            _ => return Err(format!("{}: line {}: expected `x,y`, got `{line}`", path.display(), i + 1)),
+        }
+    }
+    if out.is_empty() {
+        return Err(format!("{}: no queries", path.display()));
+    }
+    Ok(out)
+}
+
+fn match_cmd(a: MatchArgs) -> Result<(), String> {
+    use sam_runtime::pipeline::{load_image, MatchOptions, Matcher};
+    use sam_runtime::weights::Weights;
+    let opts = MatchOptions { mutual: a.mnn, engine: sam_runtime::engine::EngineOptions { threads: a.threads, ..Default::default() }, ..Default::default() };
+    let mut m = match &a.weights {
+        Some(p) => {
+            let spec = load_spec(a.spec.as_deref().unwrap_or("sam-tiny"))?;
+            let w = Weights::load(&spec, p).map_err(|e| e.to_string())?;
+            Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())?
+        }
+        None => Matcher::embedded(opts).map_err(|e| e.to_string())?,
+    };
+    let src = load_image(&a.source).map_err(|e| e.to_string())?;
+    let tgt = load_image(&a.target).map_err(|e| e.to_string())?;
+    let start = std::time::Instant::now();
+    let res = match &a.queries {
+        Some(q) => m.match_points(&src, &tgt, &read_queries(q)?),
+        None => m.match_grid(&src, &tgt, a.grid),
+    }
+    .map_err(|e| e.to_string())?;
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    if let Some(v) = &a.viz {
+        let img = sam_runtime::viz::draw_matches(&src, &tgt, &res, sam_runtime::viz::Colour::Score, 600);
+        img.save(v).map_err(|e| format!("{}: {e}", v.display()))?;
+    }
+    let json = || {
+        let list: Vec<serde_json::Value> = res
+            .matches
+            .iter()
+            .map(|x| {
+                let mut o = serde_json::json!({"source": x.source, "target": x.target, "coarse": x.coarse, "score": x.score});
+                if let Some(mu) = x.mutual {
+                    o["mutual"] = mu.into();
+                }
+                o
+            })
+            .collect();
+        serde_json::to_string_pretty(&list).unwrap_or_default()
+    };
+    match &a.out {
+        Some(p) => {
+            let text = if p.extension().and_then(|e| e.to_str()) == Some("csv") {
+                let mut s = String::from(if a.mnn { "x_source,y_source,x_target,y_target,score,mutual\n" } else { "x_source,y_source,x_target,y_target,score\n" });
+                for x in &res.matches {
+                    s.push_str(&format!("{},{},{},{},{}", x.source[0], x.source[1], x.target[0], x.target[1], x.score));
+                    if let Some(mu) = x.mutual {
+                        s.push_str(&format!(",{}", mu as u8));
+                    }
+                    s.push('\n');
+                }
+                s
+            } else {
+                json()
+            };
+            std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+            let kept = res.matches.iter().filter(|x| x.mutual != Some(false)).count();
+            println!(
+                "{} matches ({kept} kept) in {ms:.0} ms with {} ({}, {} threads) -> {}",
+                res.matches.len(),
+                m.spec().name,
+                m.engine().attention_kernel(),
+                m.engine().threads(),
+                p.display()
+            );
+        }
+        None => println!("{}", json()),
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Spec { command: SpecCommand::Check { spec } } => {
@@ -174,6 +298,7 @@ fn run(cli: Cli) -> Result<(), String> {
             Ok(())
         }
         Command::Train(a) => train(a),
+        Command::Match(a) => match_cmd(a),
     }
 }
 

@@ -1,5 +1,7 @@
-//! The matching pipeline: images in, network inputs out (and, in later stages, matches).
+//! The matching pipeline: images in, network inputs, matches out.
 
+mod matcher;
 mod preprocess;
 
+pub use matcher::{default_model, Match, MatchError, MatchOptions, Matcher, Matches};
 pub use preprocess::{load_image, prepare, ImageError, Prepared};

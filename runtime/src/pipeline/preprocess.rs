@@ -13,12 +13,24 @@ pub enum ImageError {
     Size { path: String, source: SizeError },
 }
 
-/// Decode an image file; a missing, truncated or corrupt file is an error naming it.
+/// The largest image side decoded, in pixels.
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+/// The most memory one decoded image may take.
+pub const MAX_IMAGE_BYTES: u64 = 512 << 20;
+
+/// Decode an image file; a missing, truncated, corrupt or oversized file (sides over
+/// [`MAX_IMAGE_SIDE`], or more than [`MAX_IMAGE_BYTES`] decoded) is an error naming it,
+/// checked before decoding: never an out-of-memory abort.
 pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage, ImageError> {
     let path = path.as_ref();
     let err = |message: String| ImageError::Read { path: path.display().to_string(), message };
     let reader = image::ImageReader::open(path).map_err(|e| err(e.to_string()))?;
-    let reader = reader.with_guessed_format().map_err(|e| err(e.to_string()))?;
+    let mut reader = reader.with_guessed_format().map_err(|e| err(e.to_string()))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_IMAGE_BYTES);
+    reader.limits(limits);
     reader.decode().map_err(|e| err(e.to_string()))
 }
 

@@ -34,12 +34,15 @@ impl Adam {
         let c2 = 1.0 - b2.powi(self.t as i32);
         for i in 0..self.vars.len() {
             let Some(g) = grads.get(self.vars[i].as_tensor()) else { continue };
-            self.m[i] = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
-            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            // Detached: gradients carry the step's graph, and moments that kept it would
+            // chain every step's graph into memory.
+            let g = g.detach();
+            self.m[i] = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?.detach();
+            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let mhat = (&self.m[i] / c1)?;
             let vhat = (&self.v[i] / c2)?;
             let upd = (mhat / (vhat.sqrt()? + self.eps)?)?;
-            let new = (self.vars[i].as_tensor() - (upd * lr)?)?;
+            let new = (self.vars[i].as_tensor().detach() - (upd * lr)?)?;
             self.vars[i].set(&new)?;
         }
         Ok(())

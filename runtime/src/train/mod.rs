@@ -222,7 +222,7 @@ impl Trainer {
         for (name, (m, v, n)) in acc {
             for (key, batch) in [("running_mean", m), ("running_var", v)] {
                 let var = &data[&format!("{name}.{key}")];
-                let new = ((var.as_tensor() * (1.0 - BN_MOMENTUM))? + ((batch / n as f64)? * BN_MOMENTUM)?)?;
+                let new = ((var.as_tensor().detach() * (1.0 - BN_MOMENTUM))? + ((batch / n as f64)? * BN_MOMENTUM)?)?;
                 var.set(&new)?;
             }
         }

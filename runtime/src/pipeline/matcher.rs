@@ -1,0 +1,214 @@
+//! The matcher: two images and query points in, correspondences out, in the original
+//! images' pixel coordinates (x = column, y = row).
+//!
+//! CNN features and the target-only projections are computed once per pair; queries run
+//! in batches of L, in a shuffled (deterministic) order as in the paper's training, and
+//! come back in the caller's order.
+
+use image::DynamicImage;
+use sam_spec::Spec;
+
+use super::preprocess::{prepare, ImageError, Prepared};
+use crate::engine::{BatchMatches, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
+use crate::weights::{SplitMix, Weights, WeightsError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MatchError {
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    #[error("query {index} at ({x}, {y}) is outside the {width}x{height} source image")]
+    QueryOutside { index: usize, x: f32, y: f32, width: u32, height: u32 },
+    #[error("this build has no default model: pass weights (sam match --weights FILE), or train one (sam train)")]
+    NoDefaultModel,
+    #[error("grid stride must be at least 1")]
+    Stride,
+}
+
+/// One correspondence.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Match {
+    /// The query, source pixels.
+    pub source: [f32; 2],
+    /// The refined match, target pixels.
+    pub target: [f32; 2],
+    /// The coarse (1/4 cell centre) match, target pixels.
+    pub coarse: [f32; 2],
+    /// The correspondence map's value at the coarse match.
+    pub score: f32,
+    /// With the mutual check: whether matching the target point back lands within the
+    /// tolerance of the query.
+    pub mutual: Option<bool>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Matches {
+    pub matches: Vec<Match>,
+    pub source_size: [u32; 2],
+    pub target_size: [u32; 2],
+}
+
+#[derive(Debug, Clone)]
+pub struct MatchOptions {
+    pub engine: EngineOptions,
+    /// Mutual nearest-neighbour check (match each target point back to the source).
+    pub mutual: bool,
+    /// Tolerance of the mutual check, source pixels (the paper: 5).
+    pub mutual_px: f32,
+    /// Seed of the query shuffle.
+    pub shuffle_seed: u64,
+}
+
+impl Default for MatchOptions {
+    fn default() -> Self {
+        MatchOptions { engine: EngineOptions::default(), mutual: false, mutual_px: 5.0, shuffle_seed: 0 }
+    }
+}
+
+/// The default model compiled into this build, if any (`models/`, see issue 6).
+pub fn default_model() -> Option<(Spec, &'static [u8])> {
+    let (name, bytes) = crate::engine::compiled::DEFAULT_MODEL?;
+    Some((Spec::shipped(name).ok()?, bytes))
+}
+
+pub struct Matcher {
+    engine: Engine,
+    opts: MatchOptions,
+    ws: Workspace,
+    src: EncodedImage,
+    tgt: EncodedImage,
+    out: BatchMatches,
+}
+
+impl Matcher {
+    pub fn new(spec: &Spec, weights: &Weights, opts: MatchOptions) -> Result<Matcher, MatchError> {
+        let engine = Engine::new(spec, weights, &opts.engine)?;
+        let ws = engine.workspace();
+        Ok(Matcher { engine, opts, ws, src: EncodedImage::default(), tgt: EncodedImage::default(), out: BatchMatches::default() })
+    }
+
+    /// From safetensors bytes (a file's contents or `include_bytes!`).
+    pub fn from_bytes(spec: &Spec, bytes: &[u8], opts: MatchOptions) -> Result<Matcher, MatchError> {
+        Matcher::new(spec, &Weights::from_bytes(spec, bytes)?, opts)
+    }
+
+    /// The shipped default model compiled into the binary.
+    pub fn embedded(opts: MatchOptions) -> Result<Matcher, MatchError> {
+        let (spec, bytes) = default_model().ok_or(MatchError::NoDefaultModel)?;
+        Matcher::from_bytes(&spec, bytes, opts)
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    pub fn spec(&self) -> &Spec {
+        self.engine.spec()
+    }
+
+    /// The stride grid `(stride·c, stride·r)` of the network-resolution source image, in
+    /// source pixels.
+    pub fn grid(&self, source: &DynamicImage, stride: usize) -> Result<Vec<[f32; 2]>, MatchError> {
+        if stride == 0 {
+            return Err(MatchError::Stride);
+        }
+        let size = self
+            .spec()
+            .input_size(source.width() as usize, source.height() as usize)
+            .map_err(|e| ImageError::Size { path: "source".into(), source: e })?;
+        let (sx, sy) = (source.width() as f32 / size.width as f32, source.height() as f32 / size.height as f32);
+        let mut v = Vec::new();
+        for r in (0..size.height).step_by(stride) {
+            for c in (0..size.width).step_by(stride) {
+                v.push([c as f32 * sx, r as f32 * sy]);
+            }
+        }
+        Ok(v)
+    }
+
+    /// Matches on the semi-dense grid (see [`grid`](Self::grid)).
+    pub fn match_grid(&mut self, source: &DynamicImage, target: &DynamicImage, stride: usize) -> Result<Matches, MatchError> {
+        let q = self.grid(source, stride)?;
+        self.match_points(source, target, &q)
+    }
+
+    /// Each query's correspondent in the target.
+    pub fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
+        let spec = self.engine.spec().clone();
+        let ps = prepare(&spec, source, "source")?;
+        let pt = prepare(&spec, target, "target")?;
+        let (sw, sh) = (source.width(), source.height());
+        for (index, &[x, y]) in queries.iter().enumerate() {
+            if !(x >= 0.0 && y >= 0.0 && x < sw as f32 && y < sh as f32) {
+                return Err(MatchError::QueryOutside { index, x, y, width: sw, height: sh });
+            }
+        }
+        self.engine.encode(&ps, &mut self.ws, &mut self.src)?;
+        self.engine.encode(&pt, &mut self.ws, &mut self.tgt)?;
+        let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
+        let fwd = self.run(&net, false)?;
+        let mut matches: Vec<Match> = queries
+            .iter()
+            .zip(&fwd)
+            .map(|(&q, &(refined, coarse, score))| Match {
+                source: q,
+                target: to_original(refined, &pt),
+                coarse: to_original(coarse, &pt),
+                score,
+                mutual: None,
+            })
+            .collect();
+        if self.opts.mutual {
+            // Back from the target: its refined matches are the queries.
+            let back_q: Vec<[usize; 2]> = fwd
+                .iter()
+                .map(|&(r, _, _)| [(r[0].round() as usize).min(pt.width - 1), (r[1].round() as usize).min(pt.height - 1)])
+                .collect();
+            let back = self.run(&back_q, true)?;
+            for (m, &(r, _, _)) in matches.iter_mut().zip(&back) {
+                let b = to_original(r, &ps);
+                let d = ((b[0] - m.source[0]).powi(2) + (b[1] - m.source[1]).powi(2)).sqrt();
+                m.mutual = Some(d <= self.opts.mutual_px);
+            }
+        }
+        Ok(Matches { matches, source_size: [sw, sh], target_size: [target.width(), target.height()] })
+    }
+
+    /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
+    #[allow(clippy::type_complexity)]
+    fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<Vec<([f32; 2], [f32; 2], f32)>, MatchError> {
+        let l = self.engine.spec().latent.queries;
+        let mut order: Vec<usize> = (0..queries.len()).collect();
+        let mut rng = SplitMix::new(self.opts.shuffle_seed);
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
+        let mut res = vec![([0.0; 2], [0.0; 2], 0.0); queries.len()];
+        let mut batch = Vec::with_capacity(l);
+        for chunk in order.chunks(l) {
+            batch.clear();
+            batch.extend(chunk.iter().map(|&i| queries[i]));
+            let (s, t) = if reverse { (&self.tgt, &mut self.src) } else { (&self.src, &mut self.tgt) };
+            self.engine.match_batch(&mut self.ws, s, t, &batch, &mut self.out, None)?;
+            for (k, &i) in chunk.iter().enumerate() {
+                res[i] = (self.out.refined[k], self.out.coarse[k], self.out.scores[k]);
+            }
+        }
+        Ok(res)
+    }
+}
+
+/// Original pixels → the network input's integer pixel (nearest, clamped).
+fn to_network(q: [f32; 2], p: &Prepared) -> [usize; 2] {
+    let x = (q[0] as f64 / p.scale_x).round().max(0.0) as usize;
+    let y = (q[1] as f64 / p.scale_y).round().max(0.0) as usize;
+    [x.min(p.width - 1), y.min(p.height - 1)]
+}
+
+/// Network pixels → original pixels (`x · scale`, the LoFTR convention).
+fn to_original(q: [f32; 2], p: &Prepared) -> [f32; 2] {
+    [(q[0] as f64 * p.scale_x) as f32, (q[1] as f64 * p.scale_y) as f32]
+}
