@@ -20,6 +20,8 @@
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 pub mod engine;
+#[cfg(feature = "eval")]
+pub mod eval;
 pub mod kernels;
 pub mod pipeline;
 #[cfg(feature = "reference")]

@@ -25,6 +25,57 @@ enum Command {
     /// Match two images: query points (a grid or a file) in the source, their
     /// correspondents in the target.
     Match(MatchArgs),
+    /// Weights files.
+    Weights {
+        #[command(subcommand)]
+        command: WeightsCommand,
+    },
+    /// The paper's study on a dataset: MA, MA_text and AUC.
+    Eval {
+        #[command(subcommand)]
+        kind: EvalKind,
+    },
+}
+
+#[derive(Subcommand)]
+enum WeightsCommand {
+    /// The matcher of one training run with the refinement network of another (the two
+    /// phases train separately): every tensor from MATCHER except `refinement.*`.
+    Combine {
+        matcher: PathBuf,
+        refinement: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "sam-tiny")]
+        spec: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalKind {
+    /// HPatches layout: <seq>/1.<ext>, k.<ext>, H_1_k.
+    Homography(EvalArgs),
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    root: PathBuf,
+    /// Write the report as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Score another matcher's `<pair>.csv` files instead of running ours.
+    #[arg(long)]
+    predictions: Option<PathBuf>,
+    #[arg(long, default_value_t = 8)]
+    stride: usize,
+    /// Weights (safetensors); default: the model compiled into the binary.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// The spec of --weights; default: sam-tiny.
+    #[arg(long)]
+    spec: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
 }
 
 #[derive(clap::Args)]
@@ -121,7 +172,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
     let div = spec.input.divisible_by;
     cfg.width = w.parse().map_err(|_| "--size width is not a number")?;
     cfg.height = h.parse().map_err(|_| "--size height is not a number")?;
-    if cfg.width % div != 0 || cfg.height % div != 0 {
+    if !cfg.width.is_multiple_of(div) || !cfg.height.is_multiple_of(div) {
         return Err(format!("--size sides must be multiples of {div}"));
     }
     cfg.queries = spec.latent.queries;
@@ -140,6 +191,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
             Some(p) => {
                 let mut w = Weights::load(&spec, p).map_err(|e| e.to_string())?;
                 if phase == Phase::Match {
+                    #[allow(clippy::type_complexity)]
                     let copies: Vec<(String, (Vec<usize>, Vec<f32>))> = w
                         .tensors
                         .iter()
@@ -207,7 +259,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let parsed: Option<Vec<f32>> = line.split(|c| c == ',' || c == ' ' || c == '\t').filter(|s| !s.is_empty()).map(|s| s.parse().ok()).collect();
+        let parsed: Option<Vec<f32>> = line.split([',', ' ', '\t']).filter(|s| !s.is_empty()).map(|s| s.parse().ok()).collect();
         match parsed.as_deref() {
             Some([x, y]) => out.push([*x, *y]),
             _ if i == 0 => continue, // a header
@@ -221,17 +273,8 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 }
 
 fn match_cmd(a: MatchArgs) -> Result<(), String> {
-    use sam_runtime::pipeline::{load_image, MatchOptions, Matcher};
-    use sam_runtime::weights::Weights;
-    let opts = MatchOptions { mutual: a.mnn, engine: sam_runtime::engine::EngineOptions { threads: a.threads, ..Default::default() }, ..Default::default() };
-    let mut m = match &a.weights {
-        Some(p) => {
-            let spec = load_spec(a.spec.as_deref().unwrap_or("sam-tiny"))?;
-            let w = Weights::load(&spec, p).map_err(|e| e.to_string())?;
-            Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())?
-        }
-        None => Matcher::embedded(opts).map_err(|e| e.to_string())?,
-    };
+    use sam_runtime::pipeline::load_image;
+    let mut m = matcher(&a.weights, &a.spec, a.threads, a.mnn)?;
     let src = load_image(&a.source).map_err(|e| e.to_string())?;
     let tgt = load_image(&a.target).map_err(|e| e.to_string())?;
     let start = std::time::Instant::now();
@@ -290,6 +333,48 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn matcher(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool) -> Result<sam_runtime::pipeline::Matcher, String> {
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let opts = MatchOptions { mutual, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
+    match weights {
+        Some(p) => {
+            let spec = load_spec(spec.as_deref().unwrap_or("sam-tiny"))?;
+            let w = sam_runtime::weights::Weights::load(&spec, p).map_err(|e| e.to_string())?;
+            Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
+        }
+        None => Matcher::embedded(opts).map_err(|e| e.to_string()),
+    }
+}
+
+fn eval_cmd(kind: EvalKind) -> Result<(), String> {
+    use sam_runtime::eval::{self, EvalOptions, Predictor};
+    let EvalKind::Homography(a) = kind;
+    let opts = EvalOptions { stride: a.stride, ..Default::default() };
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let progress = |i: usize, n: usize| {
+        if tty {
+            eprint!("\rpair {i}/{n}");
+            if i == n {
+                eprintln!();
+            }
+        }
+    };
+    let report = match &a.predictions {
+        Some(dir) => eval::homography(&a.root, Predictor::External(dir), &opts, progress),
+        None => {
+            let mut m = matcher(&a.weights, &a.spec, a.threads, true)?;
+            eval::homography(&a.root, Predictor::Ours(&mut m), &opts, progress)
+        }
+    }
+    .map_err(|e| e.to_string())?;
+    print!("{}", report.table(&format!("homography {}", a.root.display())));
+    if let Some(j) = &a.json {
+        let text = serde_json::to_string_pretty(&report.to_json()).unwrap_or_default();
+        std::fs::write(j, text).map_err(|e| format!("{}: {e}", j.display()))?;
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Spec { command: SpecCommand::Check { spec } } => {
@@ -299,6 +384,21 @@ fn run(cli: Cli) -> Result<(), String> {
         }
         Command::Train(a) => train(a),
         Command::Match(a) => match_cmd(a),
+        Command::Eval { kind } => eval_cmd(kind),
+        Command::Weights { command: WeightsCommand::Combine { matcher, refinement, out, spec } } => {
+            use sam_runtime::weights::Weights;
+            let spec = load_spec(&spec)?;
+            let mut w = Weights::load(&spec, &matcher).map_err(|e| e.to_string())?;
+            let r = Weights::load(&spec, &refinement).map_err(|e| e.to_string())?;
+            for (name, t) in r.tensors {
+                if name.starts_with("refinement.") {
+                    w.tensors.insert(name, t);
+                }
+            }
+            w.save(&spec.name, &out).map_err(|e| e.to_string())?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
     }
 }
 

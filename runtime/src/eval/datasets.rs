@@ -1,0 +1,102 @@
+//! Dataset loaders, each failing clearly (naming the file) on malformed input.
+
+use std::path::{Path, PathBuf};
+
+use super::geometry::Homography;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {message}")]
+    Malformed { path: String, message: String },
+    #[error("{path}: no pairs found (expected <seq>/1.<ext>, <seq>/k.<ext> and <seq>/H_1_k)")]
+    Empty { path: String },
+}
+
+fn malformed(path: &Path, message: impl Into<String>) -> DatasetError {
+    DatasetError::Malformed { path: path.display().to_string(), message: message.into() }
+}
+
+/// One homography pair: image 1 → image k with `H_1_k` (original pixels).
+#[derive(Debug, Clone)]
+pub struct HomographyPair {
+    pub name: String,
+    pub source: PathBuf,
+    pub target: PathBuf,
+    pub h: Homography,
+}
+
+/// A 3×3 matrix of 9 numbers separated by white space.
+pub fn read_homography(path: &Path) -> Result<Homography, DatasetError> {
+    let text = std::fs::read_to_string(path).map_err(|e| malformed(path, e.to_string()))?;
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|t| t.parse::<f64>().map_err(|_| malformed(path, format!("`{t}` is not a number"))))
+        .collect::<Result<_, _>>()?;
+    if v.len() != 9 {
+        return Err(malformed(path, format!("a homography needs 9 numbers, found {}", v.len())));
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(malformed(path, "non-finite entry"));
+    }
+    Ok(std::array::from_fn(|i| v[i]))
+}
+
+fn find_image(dir: &Path, stem: &str) -> Option<PathBuf> {
+    ["png", "jpg", "jpeg", "ppm", "pgm"].iter().map(|e| dir.join(format!("{stem}.{e}"))).find(|p| p.exists())
+}
+
+/// HPatches layout: `ROOT/<seq>/1.<ext>`, `k.<ext>` and `H_1_k` for k = 2..6; sequences
+/// sorted by name. A sequence folder without an image 1 or with a malformed `H_1_k` is an
+/// error; a missing `k` simply has no pair.
+pub fn hpatches(root: &Path) -> Result<Vec<HomographyPair>, DatasetError> {
+    let mut seqs: Vec<PathBuf> = std::fs::read_dir(root)
+        .map_err(|e| malformed(root, e.to_string()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    seqs.sort();
+    let mut pairs = Vec::new();
+    for seq in seqs {
+        let name = seq.file_name().unwrap_or_default().to_string_lossy().to_string();
+        for k in 2..=6 {
+            let hp = seq.join(format!("H_1_{k}"));
+            if !hp.exists() {
+                continue;
+            }
+            let source = find_image(&seq, "1").ok_or_else(|| malformed(&seq, "no image 1.<ext>"))?;
+            let target = find_image(&seq, &k.to_string()).ok_or_else(|| malformed(&seq, format!("H_1_{k} but no image {k}.<ext>")))?;
+            let pair_name = if k == 2 && !seq.join("H_1_3").exists() { name.clone() } else { format!("{name}-{k}") };
+            pairs.push(HomographyPair { name: pair_name, source, target, h: read_homography(&hp)? });
+        }
+    }
+    if pairs.is_empty() {
+        return Err(DatasetError::Empty { path: root.display().to_string() });
+    }
+    Ok(pairs)
+}
+
+/// External predictions `<pair>.csv`: header `x_source,y_source,x_target,y_target`,
+/// original pixels; the source points are the queries.
+/// A (source, target) point pair, pixels.
+pub type PointPair = ([f64; 2], [f64; 2]);
+
+pub fn read_predictions(path: &Path) -> Result<Vec<PointPair>, DatasetError> {
+    let text = std::fs::read_to_string(path).map_err(|e| malformed(path, e.to_string()))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default().trim().replace(' ', "");
+    if !header.starts_with("x_source,y_source,x_target,y_target") {
+        return Err(malformed(path, format!("header must be `x_source,y_source,x_target,y_target`, got `{header}`")));
+    }
+    let mut out = Vec::new();
+    for (i, l) in lines.enumerate() {
+        if l.trim().is_empty() {
+            continue;
+        }
+        let v: Vec<f64> = l.split(',').take(4).map(|t| t.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| malformed(path, format!("line {}: `{l}`", i + 2)))?;
+        if v.len() != 4 {
+            return Err(malformed(path, format!("line {}: 4 numbers expected", i + 2)));
+        }
+        out.push(([v[0], v[1]], [v[2], v[3]]));
+    }
+    Ok(out)
+}

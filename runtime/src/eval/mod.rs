@@ -1,0 +1,232 @@
+//! The evaluator: the paper's measurements for our matcher or for any other (external
+//! predictions), on the same queries. Protocol constants follow LoFTR's (see
+//! `shared/docs/eval-protocol.md`); our choices are marked.
+//!
+//! Homography (HPatches layout): images at the evaluation resolution (shorter side 480,
+//! sides floored to multiples of 8, LoFTR), queries on the stride-8 grid `(8c, 8r)` of the
+//! source, ground truth `H' = S₂⁻¹ H S₁`, a query has ground truth when `H'·q` lands in
+//! the target. MA(η) per pair, averaged over pairs; MA_text over queries on textured
+//! pixels (Middlebury test, width 3, threshold 4, on the grey source at the evaluation
+//! resolution). Homography from the mutual matches (all matches for external
+//! predictions) by RANSAC at 3 px; mean corner error; AUC@3/5/10.
+
+pub mod datasets;
+pub mod geometry;
+pub mod metrics;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use image::DynamicImage;
+
+use crate::pipeline::{load_image, MatchError, Matcher};
+use datasets::DatasetError;
+use geometry::{corner_error, find_homography, Homography, RansacOptions};
+use metrics::{auc, ma, textured_mask, MA_ETAS};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Match(#[from] MatchError),
+    #[error(transparent)]
+    Image(#[from] crate::pipeline::ImageError),
+}
+
+/// Evaluation settings.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    pub stride: usize,
+    /// Shorter side of the evaluation resolution.
+    pub short_side: usize,
+    pub textureless_width: usize,
+    pub textureless_threshold: f64,
+    pub ransac: RansacOptions,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions { stride: 8, short_side: 480, textureless_width: 3, textureless_threshold: 4.0, ransac: RansacOptions::default() }
+    }
+}
+
+/// Who predicts the correspondences.
+pub enum Predictor<'a> {
+    Ours(&'a mut Matcher),
+    /// `<pair>.csv` files in a folder (see [`datasets::read_predictions`]).
+    External(&'a Path),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairResult {
+    pub name: String,
+    pub queries: usize,
+    pub with_truth: usize,
+    pub textured: usize,
+    pub ma: BTreeMap<String, f64>,
+    pub ma_text: BTreeMap<String, f64>,
+    /// Mean corner error at the evaluation resolution (infinite on failure).
+    pub corner_error: f64,
+    pub matches_used: usize,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    pub pairs: usize,
+    pub ma: BTreeMap<String, f64>,
+    pub ma_text: BTreeMap<String, f64>,
+    pub auc: BTreeMap<String, f64>,
+    pub per_pair: Vec<PairResult>,
+}
+
+fn key(v: f64) -> String {
+    format!("{v}")
+}
+
+/// Evaluation size of an image: shorter side to `short`, sides floored to multiples of 8.
+fn eval_size(w: u32, h: u32, short: usize) -> (usize, usize) {
+    let s = short as f64 / w.min(h) as f64;
+    let f = |v: u32| (((v as f64 * s).round_ties_even() as usize) / 8 * 8).max(8);
+    (f(w), f(h))
+}
+
+fn mean_over_pairs(per: &[PairResult], get: impl Fn(&PairResult) -> Option<f64>) -> f64 {
+    let v: Vec<f64> = per.iter().filter_map(get).collect();
+    if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
+}
+
+pub const HOMOGRAPHY_AUC: [f64; 3] = [3.0, 5.0, 10.0];
+
+/// The homography study on an HPatches-layout folder.
+pub fn homography(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progress: impl FnMut(usize, usize)) -> Result<Report, EvalError> {
+    let pairs = datasets::hpatches(root)?;
+    let mut per = Vec::with_capacity(pairs.len());
+    for (i, p) in pairs.iter().enumerate() {
+        progress(i, pairs.len());
+        let src = load_image(&p.source)?;
+        let tgt = load_image(&p.target)?;
+        per.push(homography_pair(&p.name, &src, &tgt, &p.h, &mut predictor, o)?);
+    }
+    progress(pairs.len(), pairs.len());
+    let mut r = Report { pairs: per.len(), ma: BTreeMap::new(), ma_text: BTreeMap::new(), auc: BTreeMap::new(), per_pair: vec![] };
+    for eta in MA_ETAS {
+        r.ma.insert(key(eta), mean_over_pairs(&per, |x| x.ma.get(&key(eta)).copied()));
+        r.ma_text.insert(key(eta), mean_over_pairs(&per, |x| x.ma_text.get(&key(eta)).copied()));
+    }
+    let errs: Vec<f64> = per.iter().map(|x| x.corner_error).collect();
+    for t in HOMOGRAPHY_AUC {
+        r.auc.insert(key(t), auc(&errs, t));
+    }
+    r.per_pair = per;
+    Ok(r)
+}
+
+fn homography_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, h: &Homography, predictor: &mut Predictor, o: &EvalOptions) -> Result<PairResult, EvalError> {
+    let (w1, h1) = eval_size(src.width(), src.height(), o.short_side);
+    let (w2, h2) = eval_size(tgt.width(), tgt.height(), o.short_side);
+    let s1 = (src.width() as f64 / w1 as f64, src.height() as f64 / h1 as f64);
+    let s2 = (tgt.width() as f64 / w2 as f64, tgt.height() as f64 / h2 as f64);
+    let hs = geometry::mul(&[1.0 / s2.0, 0.0, 0.0, 0.0, 1.0 / s2.1, 0.0, 0.0, 0.0, 1.0], &geometry::mul(h, &[s1.0, 0.0, 0.0, 0.0, s1.1, 0.0, 0.0, 0.0, 1.0]));
+    // Queries and predictions, evaluation pixels; `keep` marks matches used for the homography.
+    let (queries, preds, keep): (Vec<[f64; 2]>, Vec<[f64; 2]>, Vec<bool>) = match predictor {
+        Predictor::Ours(m) => {
+            let mut q = Vec::new();
+            for r in (0..h1).step_by(o.stride) {
+                for c in (0..w1).step_by(o.stride) {
+                    q.push([(c as f64 * s1.0) as f32, (r as f64 * s1.1) as f32]);
+                }
+            }
+            let res = m.match_points(src, tgt, &q)?;
+            let to_eval1 = |p: [f32; 2]| [p[0] as f64 / s1.0, p[1] as f64 / s1.1];
+            let to_eval2 = |p: [f32; 2]| [p[0] as f64 / s2.0, p[1] as f64 / s2.1];
+            (
+                res.matches.iter().map(|x| to_eval1(x.source)).collect(),
+                res.matches.iter().map(|x| to_eval2(x.target)).collect(),
+                res.matches.iter().map(|x| x.mutual != Some(false)).collect(),
+            )
+        }
+        Predictor::External(dir) => {
+            let rows = datasets::read_predictions(&dir.join(format!("{name}.csv")))?;
+            (
+                rows.iter().map(|(a, _)| [a[0] / s1.0, a[1] / s1.1]).collect(),
+                rows.iter().map(|(_, b)| [b[0] / s2.0, b[1] / s2.1]).collect(),
+                vec![true; rows.len()],
+            )
+        }
+    };
+    let grey = src.resize_exact(w1 as u32, h1 as u32, image::imageops::FilterType::Triangle).to_luma8();
+    let mask = textured_mask(grey.as_raw(), w1, h1, o.textureless_width, o.textureless_threshold);
+    let mut errors = Vec::with_capacity(queries.len());
+    let mut errors_text = Vec::new();
+    for (q, p) in queries.iter().zip(&preds) {
+        let gt = geometry::apply(&hs, *q).filter(|g| g[0] >= 0.0 && g[1] >= 0.0 && g[0] <= w2 as f64 - 1.0 && g[1] <= h2 as f64 - 1.0);
+        let e = gt.map(|g| geometry::dist(g, *p));
+        errors.push(e);
+        let (qx, qy) = ((q[0].round() as usize).min(w1 - 1), (q[1].round() as usize).min(h1 - 1));
+        if mask[qy * w1 + qx] {
+            errors_text.push(e);
+        }
+    }
+    let (src_pts, dst_pts): (Vec<[f64; 2]>, Vec<[f64; 2]>) = queries.iter().zip(&preds).zip(&keep).filter(|(_, &k)| k).map(|((a, b), _)| (*a, *b)).unzip();
+    let est = find_homography(&src_pts, &dst_pts, &o.ransac).map(|(h, _)| h);
+    let mut r = PairResult {
+        name: name.to_string(),
+        queries: queries.len(),
+        with_truth: errors.iter().flatten().count(),
+        textured: errors_text.iter().flatten().count(),
+        ma: BTreeMap::new(),
+        ma_text: BTreeMap::new(),
+        corner_error: corner_error(est.as_ref(), &hs, w1, h1),
+        matches_used: src_pts.len(),
+    };
+    for eta in MA_ETAS {
+        if let Some(v) = ma(&errors, eta) {
+            r.ma.insert(key(eta), v);
+        }
+        if let Some(v) = ma(&errors_text, eta) {
+            r.ma_text.insert(key(eta), v);
+        }
+    }
+    Ok(r)
+}
+
+impl Report {
+    /// A table like the paper's.
+    pub fn table(&self, title: &str) -> String {
+        let mut s = format!("{title}: {} pairs\n", self.pairs);
+        let etas: Vec<String> = MA_ETAS.iter().map(|&e| key(e)).collect();
+        s.push_str(&format!("{:<10}{}\n", "eta (px)", etas.iter().map(|e| format!("{e:>8}")).collect::<String>()));
+        s.push_str(&format!("{:<10}{}\n", "MA", etas.iter().map(|e| format!("{:>8.3}", self.ma[e])).collect::<String>()));
+        s.push_str(&format!("{:<10}{}\n", "MA_text", etas.iter().map(|e| format!("{:>8.3}", self.ma_text[e])).collect::<String>()));
+        let aucs: Vec<String> = self.auc.keys().cloned().collect();
+        let mut aucs_sorted = aucs.clone();
+        aucs_sorted.sort_by(|a, b| a.parse::<f64>().unwrap_or(0.0).total_cmp(&b.parse::<f64>().unwrap_or(0.0)));
+        s.push_str(&format!(
+            "AUC       {}\n",
+            aucs_sorted.iter().map(|t| format!("@{t}: {:.3}  ", self.auc[t])).collect::<String>()
+        ));
+        s
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        // Infinite corner errors (failures) become null.
+        let num = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
+        serde_json::json!({
+            "pairs": self.pairs,
+            "ma": self.ma,
+            "ma_text": self.ma_text,
+            "auc": self.auc,
+            "per_pair": self.per_pair.iter().map(|p| serde_json::json!({
+                "name": p.name,
+                "queries": p.queries,
+                "with_truth": p.with_truth,
+                "textured": p.textured,
+                "ma": p.ma,
+                "ma_text": p.ma_text,
+                "corner_error": num(p.corner_error),
+                "matches_used": p.matches_used,
+            })).collect::<Vec<_>>(),
+        })
+    }
+}
