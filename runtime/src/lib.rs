@@ -19,6 +19,8 @@
 // Kernels take many scalar sizes by design.
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
+#[cfg(feature = "reference")]
+pub mod bench;
 pub mod engine;
 #[cfg(feature = "eval")]
 pub mod eval;

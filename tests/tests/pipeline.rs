@@ -2,6 +2,9 @@
 //! with its message. Weights are random here (the trained default model is issue 6), so
 //! these tests check plumbing, coordinates and errors, not match quality.
 
+// `.err().expect()`: expect_err would print the whole Ok value (thousands of matches).
+#![allow(clippy::err_expect)]
+
 mod common;
 
 use sam_runtime::pipeline::{load_image, MatchError, MatchOptions, Matcher};

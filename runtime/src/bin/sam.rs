@@ -25,6 +25,8 @@ enum Command {
     /// Match two images: query points (a grid or a file) in the source, their
     /// correspondents in the target.
     Match(MatchArgs),
+    /// Time the generated engine against the candle reference on a real pair.
+    Bench(BenchArgs),
     /// Weights files.
     Weights {
         #[command(subcommand)]
@@ -35,6 +37,29 @@ enum Command {
         #[command(subcommand)]
         kind: EvalKind,
     },
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// A spec file or a shipped spec name.
+    #[arg(long, default_value = "sam-tiny")]
+    spec: String,
+    /// The image pair's size before the spec's resize rule.
+    #[arg(long, default_value = "640x480")]
+    size: String,
+    /// f32 (this build's only variant).
+    #[arg(long, default_value = "f32")]
+    variant: String,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Timed repetitions (after one warm-up) of each side.
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+    /// Skip the candle reference (it takes ~30 s a batch on sam.toml).
+    #[arg(long)]
+    no_reference: bool,
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
 }
 
 #[derive(Subcommand)]
@@ -375,6 +400,27 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     Ok(())
 }
 
+fn bench_cmd(a: BenchArgs) -> Result<(), String> {
+    if a.variant != "f32" {
+        return Err(format!("variant `{}` is not built: this build has f32 only", a.variant));
+    }
+    let spec = load_spec(&a.spec)?;
+    let (w, h) = a.size.split_once('x').ok_or("--size is WxH")?;
+    let (w, h): (u32, u32) = (w.parse().map_err(|_| "--size width")?, h.parse().map_err(|_| "--size height")?);
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/homography/graf");
+    let load = |f: &str| -> Result<image::DynamicImage, String> {
+        let img = sam_runtime::pipeline::load_image(data.join(f)).map_err(|e| e.to_string())?;
+        Ok(img.resize_exact(w, h, image::imageops::FilterType::Triangle))
+    };
+    let opts = sam_runtime::engine::EngineOptions { threads: a.threads, ..Default::default() };
+    let r = sam_runtime::bench::run(&spec, &load("1.png")?, &load("2.png")?, &opts, a.reps, !a.no_reference)?;
+    print!("{}", r.table());
+    if let Some(j) = &a.json {
+        std::fs::write(j, r.to_json()).map_err(|e| format!("{}: {e}", j.display()))?;
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Spec { command: SpecCommand::Check { spec } } => {
@@ -385,6 +431,7 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Train(a) => train(a),
         Command::Match(a) => match_cmd(a),
         Command::Eval { kind } => eval_cmd(kind),
+        Command::Bench(a) => bench_cmd(a),
         Command::Weights { command: WeightsCommand::Combine { matcher, refinement, out, spec } } => {
             use sam_runtime::weights::Weights;
             let spec = load_spec(&spec)?;

@@ -1,0 +1,206 @@
+//! `sam bench`: the generated engine and the candle reference graph on the same pair, in
+//! one process, alternating, after a warm-up; medians, minima and p95 per stage, GFLOP/s
+//! against the FMA peak measured here, peak memory, and the reference / engine ratio.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use image::DynamicImage;
+use sam_spec::Spec;
+
+use crate::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
+use crate::kernels::peak::fma_peak_gflops;
+use crate::pipeline::{prepare, Prepared};
+use crate::reference::{self, Sam};
+use crate::weights;
+
+#[derive(Debug, Clone)]
+pub struct Stat {
+    pub median_ms: f64,
+    pub min_ms: f64,
+    pub p95_ms: f64,
+}
+
+fn stat(mut v: Vec<f64>) -> Stat {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let q = |f: f64| v[((v.len() - 1) as f64 * f).round() as usize];
+    Stat { median_ms: q(0.5), min_ms: v[0], p95_ms: q(0.95) }
+}
+
+#[derive(Debug, Clone)]
+pub struct BenchReport {
+    pub spec: String,
+    pub size: [usize; 2],
+    pub variant: String,
+    pub threads: usize,
+    pub isa: String,
+    pub queries: usize,
+    pub gflop: f64,
+    /// Per stage of the engine: `cnns` (backbone and refinement CNN + FPN of both images),
+    /// `target` (target-only projections), `batches` (latent stack, correlation, windows
+    /// for every batch), `match_grid` (all of it).
+    pub stages: Vec<(String, Stat)>,
+    pub reference: Option<Stat>,
+    pub peak_gflops: f64,
+    pub peak_rss_mb: f64,
+}
+
+impl BenchReport {
+    pub fn generated_ms(&self) -> f64 {
+        self.stages.iter().find(|s| s.0 == "match_grid").map_or(0.0, |s| s.1.median_ms)
+    }
+
+    pub fn gflops(&self) -> f64 {
+        self.gflop / (self.generated_ms() * 1e-3)
+    }
+
+    pub fn ratio(&self) -> Option<f64> {
+        self.reference.as_ref().map(|r| r.median_ms / self.generated_ms())
+    }
+
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{} {}x{} {} ({} threads, {}), {} queries, {:.1} GFLOP per pair\n",
+            self.spec, self.size[0], self.size[1], self.variant, self.threads, self.isa, self.queries, self.gflop
+        );
+        s.push_str(&format!("{:<14}{:>10}{:>10}{:>10}\n", "stage", "median ms", "min ms", "p95 ms"));
+        for (n, st) in &self.stages {
+            s.push_str(&format!("{n:<14}{:>10.1}{:>10.1}{:>10.1}\n", st.median_ms, st.min_ms, st.p95_ms));
+        }
+        if let Some(r) = &self.reference {
+            s.push_str(&format!("{:<14}{:>10.1}{:>10.1}{:>10.1}\n", "reference", r.median_ms, r.min_ms, r.p95_ms));
+        }
+        s.push_str(&format!(
+            "engine {:.1} GFLOP/s = {:.0}% of the measured {:.0} GFLOP/s FMA peak; peak RSS {:.0} MB",
+            self.gflops(),
+            100.0 * self.gflops() / self.peak_gflops,
+            self.peak_gflops,
+            self.peak_rss_mb
+        ));
+        if let Some(r) = self.ratio() {
+            s.push_str(&format!("; reference / engine = {r:.1}x"));
+        }
+        s.push('\n');
+        s
+    }
+
+    pub fn to_json(&self) -> String {
+        let stages: Vec<String> = self
+            .stages
+            .iter()
+            .map(|(n, st)| format!("\"{n}\": {{\"median_ms\": {:.3}, \"min_ms\": {:.3}, \"p95_ms\": {:.3}}}", st.median_ms, st.min_ms, st.p95_ms))
+            .collect();
+        let opt = |v: Option<f64>| v.map_or("null".to_string(), |x| format!("{x:.3}"));
+        format!(
+            "{{\"spec\": \"{}\", \"size\": [{}, {}], \"variant\": \"{}\", \"threads\": {}, \"isa\": \"{}\", \"queries\": {}, \"generated_ms\": {:.3}, \"reference_ms\": {}, \"ratio\": {}, \"gflops\": {:.3}, \"peak_gflops\": {:.3}, \"peak_rss_mb\": {:.1}, \"stages\": {{{}}}}}\n",
+            self.spec,
+            self.size[0],
+            self.size[1],
+            self.variant,
+            self.threads,
+            self.isa,
+            self.queries,
+            self.generated_ms(),
+            opt(self.reference.as_ref().map(|r| r.median_ms)),
+            opt(self.ratio()),
+            self.gflops(),
+            self.peak_gflops,
+            self.peak_rss_mb,
+            stages.join(", ")
+        )
+    }
+}
+
+/// Peak resident memory of this process so far (Linux `VmHWM`), MB.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Stride-8 grid queries of a network input.
+fn grid(p: &Prepared) -> Vec<[usize; 2]> {
+    let mut q = Vec::new();
+    for y in (0..p.height).step_by(8) {
+        for x in (0..p.width).step_by(8) {
+            q.push([x, y]);
+        }
+    }
+    q
+}
+
+/// Bench `spec` on `source`/`target` (already at the size to test: the spec's resize rule
+/// applies). `reps` timed repetitions after one warm-up, engine and reference alternating.
+pub fn run(spec: &Spec, source: &DynamicImage, target: &DynamicImage, opts: &EngineOptions, reps: usize, with_reference: bool) -> Result<BenchReport, String> {
+    let w = weights::init(spec, 1);
+    let eng = Engine::new(spec, &w, opts).map_err(|e| e.to_string())?;
+    let ps = prepare(spec, source, "source").map_err(|e| e.to_string())?;
+    let pt = prepare(spec, target, "target").map_err(|e| e.to_string())?;
+    let q = grid(&ps);
+    let l = spec.latent.queries;
+    let mut ws = eng.workspace();
+    let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
+    let mut out = BatchMatches::default();
+    let mut engine_run = || -> Result<[f64; 4], String> {
+        let t0 = Instant::now();
+        eng.encode(&ps, &mut ws, &mut es).map_err(|e| e.to_string())?;
+        eng.encode(&pt, &mut ws, &mut et).map_err(|e| e.to_string())?;
+        let t1 = Instant::now();
+        eng.prepare_target(&mut ws, &mut et);
+        let t2 = Instant::now();
+        for chunk in q.chunks(l) {
+            eng.match_batch(&mut ws, &es, &mut et, chunk, &mut out, None).map_err(|e| e.to_string())?;
+        }
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok([ms(t0, t1), ms(t1, t2), ms(t2, t3), ms(t0, t3)])
+    };
+    let sam = if with_reference {
+        Some(Sam::new(reference::var_builder(&w, &Device::Cpu).map_err(|e| e.to_string())?, spec).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let tensor = |p: &Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).map_err(|e| e.to_string());
+    let (st, tt) = (tensor(&ps)?, tensor(&pt)?);
+    let reference_run = |sam: &Sam| -> Result<f64, String> {
+        let t0 = Instant::now();
+        let s = sam.encode(&st).map_err(|e| e.to_string())?;
+        let t = sam.encode(&tt).map_err(|e| e.to_string())?;
+        for chunk in q.chunks(l) {
+            sam.match_batch(&s, &t, chunk, None).map_err(|e| e.to_string())?;
+        }
+        Ok(t0.elapsed().as_secs_f64() * 1e3)
+    };
+    engine_run()?;
+    if let Some(s) = &sam {
+        reference_run(s)?;
+    }
+    let mut stages: [Vec<f64>; 4] = Default::default();
+    let mut refs = Vec::new();
+    for _ in 0..reps.max(1) {
+        let t = engine_run()?;
+        for (v, x) in stages.iter_mut().zip(t) {
+            v.push(x);
+        }
+        if let Some(s) = &sam {
+            refs.push(reference_run(s)?);
+        }
+    }
+    let size = sam_spec::InputSize { width: ps.width, height: ps.height };
+    let gflop = spec.flops(size, q.len()).total() as f64 * 1e-9;
+    let names = ["cnns", "target", "batches", "match_grid"];
+    Ok(BenchReport {
+        spec: spec.name.clone(),
+        size: [ps.width, ps.height],
+        variant: "f32".into(),
+        threads: eng.threads(),
+        isa: eng.attention_kernel().to_string(),
+        queries: q.len(),
+        gflop,
+        stages: names.iter().zip(stages).map(|(n, v)| (n.to_string(), stat(v))).collect(),
+        reference: (!refs.is_empty()).then(|| stat(refs)),
+        peak_gflops: fma_peak_gflops(eng.isa(), eng.threads(), 300),
+        peak_rss_mb: peak_rss_mb(),
+    })
+}
