@@ -100,3 +100,67 @@ fn perfect_external_predictions_score_one() {
     assert!(r.ma["3"] < 0.05 && r.ma["5"] > 0.95, "{:?}", r.ma);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn middlebury_loader_and_perfect_stereo_predictions() {
+    let root = common::data_dir().join("stereo");
+    let pairs = datasets::middlebury(&root).unwrap();
+    assert_eq!(pairs.len(), 1);
+    let d = &pairs[0].disparity;
+    assert_eq!((d.width, d.height), (741, 500));
+    let known = d.data.iter().filter(|v| v.is_finite()).count();
+    assert!(known > d.data.len() / 2 && known < d.data.len(), "{known} known disparities");
+    // Perfect predictions from the disparity itself score MA = 1.
+    let dir = std::env::temp_dir().join(format!("sam-eval-stereo-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut csv = String::from("x_source,y_source,x_target,y_target\n");
+    for y in (0..500).step_by(9) {
+        for x in (0..741).step_by(7) {
+            if let Some(v) = d.at(x, y) {
+                csv.push_str(&format!("{x},{y},{},{y}\n", x as f64 - v as f64));
+            }
+        }
+    }
+    std::fs::write(dir.join("motorcycle.csv"), csv).unwrap();
+    let r = eval::stereo(&root, Predictor::External(&dir), &EvalOptions::default(), |_, _| {}).unwrap();
+    assert!(r.ma.values().all(|&v| (v - 1.0).abs() < 1e-12), "{:?}", r.ma);
+    assert!(r.auc.is_empty());
+    // Malformed PFM files are named.
+    let bad = dir.join("bad.pfm");
+    std::fs::write(&bad, b"PF\n2 2\n-1.0\n").unwrap();
+    assert!(datasets::read_pfm(&bad).unwrap_err().to_string().contains("bad.pfm"));
+    std::fs::write(&bad, b"Pf\n4 4\n-1.0\n\0\0\0\0").unwrap();
+    assert!(datasets::read_pfm(&bad).unwrap_err().to_string().contains("needed"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn wxbs_loader_and_perfect_sparse_predictions() {
+    // A WxBS-layout scene made from the graf pair and its homography.
+    let dir = std::env::temp_dir().join(format!("sam-eval-sparse-{}", std::process::id()));
+    let scene = dir.join("data/graf");
+    std::fs::create_dir_all(&scene).unwrap();
+    let g = common::data_dir().join("homography/graf");
+    std::fs::copy(g.join("1.png"), scene.join("01.png")).unwrap();
+    std::fs::copy(g.join("2.png"), scene.join("02.png")).unwrap();
+    let h = datasets::read_homography(&g.join("H_1_2")).unwrap();
+    let mut corrs = String::new();
+    let mut preds = String::from("x_source,y_source,x_target,y_target\n");
+    for i in 0..40 {
+        let p = [50.0 + 17.3 * i as f64, 80.0 + 11.1 * i as f64];
+        let t = geometry::apply(&h, p).unwrap();
+        corrs.push_str(&format!("{} {} {} {}\n", p[0], p[1], t[0], t[1]));
+        preds.push_str(&format!("{},{},{},{}\n", p[0], p[1], t[0], t[1]));
+    }
+    std::fs::write(scene.join("corrs.txt"), &corrs).unwrap();
+    let pdir = dir.join("preds");
+    std::fs::create_dir_all(&pdir).unwrap();
+    std::fs::write(pdir.join("graf.csv"), preds).unwrap();
+    let root = dir.join("data");
+    assert_eq!(datasets::wxbs(&root).unwrap()[0].corrs.len(), 40);
+    let r = eval::sparse(&root, Predictor::External(&pdir), &EvalOptions::default(), |_, _| {}).unwrap();
+    assert!(r.ma.values().all(|&v| (v - 1.0).abs() < 1e-12), "{:?}", r.ma);
+    std::fs::write(scene.join("corrs.txt"), "1 2 3\n").unwrap();
+    assert!(datasets::wxbs(&root).unwrap_err().to_string().contains("corrs.txt"));
+    std::fs::remove_dir_all(&dir).ok();
+}

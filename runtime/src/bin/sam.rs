@@ -80,6 +80,10 @@ enum WeightsCommand {
 enum EvalKind {
     /// HPatches layout: <seq>/1.<ext>, k.<ext>, H_1_k.
     Homography(EvalArgs),
+    /// Middlebury layout: <scene>/im0.<ext>, im1.<ext>, disp0.pfm.
+    Stereo(EvalArgs),
+    /// WxBS layout: <scene>/01.<ext>, 02.<ext>, corrs.txt; the labelled points are the queries.
+    Sparse(EvalArgs),
 }
 
 #[derive(clap::Args)]
@@ -373,10 +377,14 @@ fn matcher(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mut
 
 fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     use sam_runtime::eval::{self, EvalOptions, Predictor};
-    let EvalKind::Homography(a) = kind;
+    let (what, a, run): (&str, EvalArgs, fn(&std::path::Path, Predictor, &EvalOptions, &mut dyn FnMut(usize, usize)) -> Result<eval::Report, eval::EvalError>) = match kind {
+        EvalKind::Homography(a) => ("homography", a, |r, p, o, f| eval::homography(r, p, o, f)),
+        EvalKind::Stereo(a) => ("stereo", a, |r, p, o, f| eval::stereo(r, p, o, f)),
+        EvalKind::Sparse(a) => ("sparse", a, |r, p, o, f| eval::sparse(r, p, o, f)),
+    };
     let opts = EvalOptions { stride: a.stride, ..Default::default() };
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let progress = |i: usize, n: usize| {
+    let mut progress = |i: usize, n: usize| {
         if tty {
             eprint!("\rpair {i}/{n}");
             if i == n {
@@ -385,14 +393,14 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
         }
     };
     let report = match &a.predictions {
-        Some(dir) => eval::homography(&a.root, Predictor::External(dir), &opts, progress),
+        Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
             let mut m = matcher(&a.weights, &a.spec, a.threads, true)?;
-            eval::homography(&a.root, Predictor::Ours(&mut m), &opts, progress)
+            run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }
     .map_err(|e| e.to_string())?;
-    print!("{}", report.table(&format!("homography {}", a.root.display())));
+    print!("{}", report.table(&format!("{what} {}", a.root.display())));
     if let Some(j) = &a.json {
         let text = serde_json::to_string_pretty(&report.to_json()).unwrap_or_default();
         std::fs::write(j, text).map_err(|e| format!("{}: {e}", j.display()))?;

@@ -100,3 +100,131 @@ pub fn read_predictions(path: &Path) -> Result<Vec<PointPair>, DatasetError> {
     }
     Ok(out)
 }
+
+/// Middlebury stereo: `ROOT/<scene>/im0.<ext>`, `im1.<ext>`, `disp0.pfm`.
+#[derive(Debug, Clone)]
+pub struct StereoPair {
+    pub name: String,
+    pub left: PathBuf,
+    pub right: PathBuf,
+    pub disparity: Disparity,
+}
+
+/// A disparity map, row-major top-down; `None` where unknown (`inf` in the file).
+#[derive(Debug, Clone)]
+pub struct Disparity {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Disparity {
+    pub fn at(&self, x: usize, y: usize) -> Option<f32> {
+        let d = *self.data.get(y * self.width + x)?;
+        d.is_finite().then_some(d)
+    }
+}
+
+/// A greyscale PFM (`Pf`): header, `W H`, scale (negative: little-endian), float rows
+/// stored bottom-up.
+pub fn read_pfm(path: &Path) -> Result<Disparity, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|e| malformed(path, e.to_string()))?;
+    let mut fields = Vec::new();
+    let mut pos = 0;
+    while fields.len() < 4 && pos < bytes.len() {
+        while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        let start = pos;
+        while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        fields.push(String::from_utf8_lossy(&bytes[start..pos]).to_string());
+    }
+    pos += 1; // the single white-space byte before the data
+    if fields.len() < 4 || fields[0] != "Pf" {
+        return Err(malformed(path, "not a greyscale PFM (header `Pf`)"));
+    }
+    let (w, h): (usize, usize) = match (fields[1].parse(), fields[2].parse()) {
+        (Ok(w), Ok(h)) if w > 0 && h > 0 => (w, h),
+        _ => return Err(malformed(path, format!("bad size `{} {}`", fields[1], fields[2]))),
+    };
+    let scale: f64 = fields[3].parse().map_err(|_| malformed(path, format!("bad scale `{}`", fields[3])))?;
+    let need = w * h * 4;
+    if bytes.len() < pos + need {
+        return Err(malformed(path, format!("{} bytes of data, {need} needed for {w}x{h}", bytes.len().saturating_sub(pos))));
+    }
+    let raw = &bytes[pos..pos + need];
+    let mut data = vec![0f32; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let i = ((h - 1 - y) * w + x) * 4;
+            let b = [raw[i], raw[i + 1], raw[i + 2], raw[i + 3]];
+            data[y * w + x] = if scale < 0.0 { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
+        }
+    }
+    Ok(Disparity { width: w, height: h, data })
+}
+
+fn scenes(root: &Path) -> Result<Vec<PathBuf>, DatasetError> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(root)
+        .map_err(|e| malformed(root, e.to_string()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+fn name_of(p: &Path) -> String {
+    p.file_name().unwrap_or_default().to_string_lossy().to_string()
+}
+
+pub fn middlebury(root: &Path) -> Result<Vec<StereoPair>, DatasetError> {
+    let mut out = Vec::new();
+    for s in scenes(root)? {
+        let left = find_image(&s, "im0").ok_or_else(|| malformed(&s, "no im0.<ext>"))?;
+        let right = find_image(&s, "im1").ok_or_else(|| malformed(&s, "no im1.<ext>"))?;
+        let disparity = read_pfm(&s.join("disp0.pfm"))?;
+        out.push(StereoPair { name: name_of(&s), left, right, disparity });
+    }
+    if out.is_empty() {
+        return Err(DatasetError::Empty { path: root.display().to_string() });
+    }
+    Ok(out)
+}
+
+/// WxBS: `ROOT/<scene>/01.<ext>`, `02.<ext>`, `corrs.txt` (rows `x1 y1 x2 y2`).
+#[derive(Debug, Clone)]
+pub struct SparsePair {
+    pub name: String,
+    pub source: PathBuf,
+    pub target: PathBuf,
+    pub corrs: Vec<PointPair>,
+}
+
+pub fn wxbs(root: &Path) -> Result<Vec<SparsePair>, DatasetError> {
+    let mut out = Vec::new();
+    for s in scenes(root)? {
+        let source = find_image(&s, "01").ok_or_else(|| malformed(&s, "no 01.<ext>"))?;
+        let target = find_image(&s, "02").ok_or_else(|| malformed(&s, "no 02.<ext>"))?;
+        let cp = s.join("corrs.txt");
+        let text = std::fs::read_to_string(&cp).map_err(|e| malformed(&cp, e.to_string()))?;
+        let mut corrs = Vec::new();
+        for (i, l) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let v: Vec<f64> = l.split_whitespace().map(|t| t.parse::<f64>()).collect::<Result<_, _>>().map_err(|_| malformed(&cp, format!("line {}: `{l}`", i + 1)))?;
+            if v.len() != 4 {
+                return Err(malformed(&cp, format!("line {}: 4 numbers expected, found {}", i + 1, v.len())));
+            }
+            corrs.push(([v[0], v[1]], [v[2], v[3]]));
+        }
+        if corrs.is_empty() {
+            return Err(malformed(&cp, "no correspondences"));
+        }
+        out.push(SparsePair { name: name_of(&s), source, target, corrs });
+    }
+    if out.is_empty() {
+        return Err(DatasetError::Empty { path: root.display().to_string() });
+    }
+    Ok(out)
+}

@@ -78,11 +78,16 @@ pub fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 /// Mean distance of the four image corners of a `w × h` image mapped by the estimate and
 /// by the ground truth (infinite when the estimate is missing or degenerate).
 pub fn corner_error(est: Option<&Homography>, gt: &Homography, w: usize, h: usize) -> f64 {
+    corner_error_fn(est, &|p| apply(gt, p), w, h)
+}
+
+/// [`corner_error`] with the ground truth as a point map.
+pub fn corner_error_fn(est: Option<&Homography>, gt: &dyn Fn([f64; 2]) -> Option<[f64; 2]>, w: usize, h: usize) -> f64 {
     let Some(est) = est else { return f64::INFINITY };
     let corners = [[0.0, 0.0], [0.0, h as f64 - 1.0], [w as f64 - 1.0, 0.0], [w as f64 - 1.0, h as f64 - 1.0]];
     let mut s = 0.0;
     for c in corners {
-        match (apply(est, c), apply(gt, c)) {
+        match (apply(est, c), gt(c)) {
             (Some(a), Some(b)) => s += dist(a, b),
             _ => return f64::INFINITY,
         }

@@ -21,7 +21,7 @@ use image::DynamicImage;
 
 use crate::pipeline::{load_image, MatchError, Matcher};
 use datasets::DatasetError;
-use geometry::{corner_error, find_homography, Homography, RansacOptions};
+use geometry::{find_homography, Homography, RansacOptions};
 use metrics::{auc, ma, textured_mask, MA_ETAS};
 
 #[derive(Debug, thiserror::Error)]
@@ -109,75 +109,98 @@ pub fn homography(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut pr
         per.push(homography_pair(&p.name, &src, &tgt, &p.h, &mut predictor, o)?);
     }
     progress(pairs.len(), pairs.len());
-    let mut r = Report { pairs: per.len(), ma: BTreeMap::new(), ma_text: BTreeMap::new(), auc: BTreeMap::new(), per_pair: vec![] };
-    for eta in MA_ETAS {
-        r.ma.insert(key(eta), mean_over_pairs(&per, |x| x.ma.get(&key(eta)).copied()));
-        r.ma_text.insert(key(eta), mean_over_pairs(&per, |x| x.ma_text.get(&key(eta)).copied()));
-    }
-    let errs: Vec<f64> = per.iter().map(|x| x.corner_error).collect();
-    for t in HOMOGRAPHY_AUC {
-        r.auc.insert(key(t), auc(&errs, t));
-    }
-    r.per_pair = per;
-    Ok(r)
+    Ok(summarise(per, &HOMOGRAPHY_AUC))
+}
+
+/// Ground truth of a source point (original pixels) in the target (original pixels).
+type Truth<'a> = &'a dyn Fn([f64; 2]) -> Option<[f64; 2]>;
+
+/// Queries: the stride grid of the evaluation-resolution source, or given points.
+enum Queries<'a> {
+    Grid,
+    Points(&'a [[f64; 2]]),
 }
 
 fn homography_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, h: &Homography, predictor: &mut Predictor, o: &EvalOptions) -> Result<PairResult, EvalError> {
+    let truth = |p: [f64; 2]| geometry::apply(h, p);
+    evaluate_pair(name, src, tgt, &truth, Queries::Grid, true, predictor, o)
+}
+
+/// One pair: predictions for the queries, errors at the evaluation resolution against the
+/// ground truth (inside the target only), MA, MA_text and, with `homography`, the corner
+/// error of the estimated homography.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Truth, queries: Queries, homography: bool, predictor: &mut Predictor, o: &EvalOptions) -> Result<PairResult, EvalError> {
     let (w1, h1) = eval_size(src.width(), src.height(), o.short_side);
     let (w2, h2) = eval_size(tgt.width(), tgt.height(), o.short_side);
     let s1 = (src.width() as f64 / w1 as f64, src.height() as f64 / h1 as f64);
     let s2 = (tgt.width() as f64 / w2 as f64, tgt.height() as f64 / h2 as f64);
-    let hs = geometry::mul(&[1.0 / s2.0, 0.0, 0.0, 0.0, 1.0 / s2.1, 0.0, 0.0, 0.0, 1.0], &geometry::mul(h, &[s1.0, 0.0, 0.0, 0.0, s1.1, 0.0, 0.0, 0.0, 1.0]));
-    // Queries and predictions, evaluation pixels; `keep` marks matches used for the homography.
-    let (queries, preds, keep): (Vec<[f64; 2]>, Vec<[f64; 2]>, Vec<bool>) = match predictor {
+    let to_eval1 = |p: [f64; 2]| [p[0] / s1.0, p[1] / s1.1];
+    let to_eval2 = |p: [f64; 2]| [p[0] / s2.0, p[1] / s2.1];
+    // Queries (original source pixels), predictions (original target pixels), and which
+    // matches the homography uses.
+    let (qs, preds, keep): (Vec<[f64; 2]>, Vec<[f64; 2]>, Vec<bool>) = match predictor {
         Predictor::Ours(m) => {
-            let mut q = Vec::new();
-            for r in (0..h1).step_by(o.stride) {
-                for c in (0..w1).step_by(o.stride) {
-                    q.push([(c as f64 * s1.0) as f32, (r as f64 * s1.1) as f32]);
+            let q: Vec<[f32; 2]> = match queries {
+                Queries::Grid => {
+                    let mut q = Vec::new();
+                    for r in (0..h1).step_by(o.stride) {
+                        for c in (0..w1).step_by(o.stride) {
+                            q.push([(c as f64 * s1.0) as f32, (r as f64 * s1.1) as f32]);
+                        }
+                    }
+                    q
                 }
-            }
+                Queries::Points(p) => p.iter().map(|p| [p[0] as f32, p[1] as f32]).collect(),
+            };
             let res = m.match_points(src, tgt, &q)?;
-            let to_eval1 = |p: [f32; 2]| [p[0] as f64 / s1.0, p[1] as f64 / s1.1];
-            let to_eval2 = |p: [f32; 2]| [p[0] as f64 / s2.0, p[1] as f64 / s2.1];
+            let f = |p: [f32; 2]| [p[0] as f64, p[1] as f64];
             (
-                res.matches.iter().map(|x| to_eval1(x.source)).collect(),
-                res.matches.iter().map(|x| to_eval2(x.target)).collect(),
+                res.matches.iter().map(|x| f(x.source)).collect(),
+                res.matches.iter().map(|x| f(x.target)).collect(),
                 res.matches.iter().map(|x| x.mutual != Some(false)).collect(),
             )
         }
         Predictor::External(dir) => {
             let rows = datasets::read_predictions(&dir.join(format!("{name}.csv")))?;
-            (
-                rows.iter().map(|(a, _)| [a[0] / s1.0, a[1] / s1.1]).collect(),
-                rows.iter().map(|(_, b)| [b[0] / s2.0, b[1] / s2.1]).collect(),
-                vec![true; rows.len()],
-            )
+            (rows.iter().map(|r| r.0).collect(), rows.iter().map(|r| r.1).collect(), vec![true; rows.len()])
         }
     };
     let grey = src.resize_exact(w1 as u32, h1 as u32, image::imageops::FilterType::Triangle).to_luma8();
     let mask = textured_mask(grey.as_raw(), w1, h1, o.textureless_width, o.textureless_threshold);
-    let mut errors = Vec::with_capacity(queries.len());
+    let mut errors = Vec::with_capacity(qs.len());
     let mut errors_text = Vec::new();
-    for (q, p) in queries.iter().zip(&preds) {
-        let gt = geometry::apply(&hs, *q).filter(|g| g[0] >= 0.0 && g[1] >= 0.0 && g[0] <= w2 as f64 - 1.0 && g[1] <= h2 as f64 - 1.0);
-        let e = gt.map(|g| geometry::dist(g, *p));
+    let (mut src_pts, mut dst_pts) = (Vec::new(), Vec::new());
+    for ((q, p), &k) in qs.iter().zip(&preds).zip(&keep) {
+        let (qe, pe) = (to_eval1(*q), to_eval2(*p));
+        let gt = truth(*q).map(to_eval2).filter(|g| g[0] >= 0.0 && g[1] >= 0.0 && g[0] <= w2 as f64 - 1.0 && g[1] <= h2 as f64 - 1.0);
+        let e = gt.map(|g| geometry::dist(g, pe));
         errors.push(e);
-        let (qx, qy) = ((q[0].round() as usize).min(w1 - 1), (q[1].round() as usize).min(h1 - 1));
+        let (qx, qy) = ((qe[0].round().max(0.0) as usize).min(w1 - 1), (qe[1].round().max(0.0) as usize).min(h1 - 1));
         if mask[qy * w1 + qx] {
             errors_text.push(e);
         }
+        if k {
+            src_pts.push(qe);
+            dst_pts.push(pe);
+        }
     }
-    let (src_pts, dst_pts): (Vec<[f64; 2]>, Vec<[f64; 2]>) = queries.iter().zip(&preds).zip(&keep).filter(|(_, &k)| k).map(|((a, b), _)| (*a, *b)).unzip();
-    let est = find_homography(&src_pts, &dst_pts, &o.ransac).map(|(h, _)| h);
+    let corner = if homography {
+        // Ground truth at the evaluation resolution: H' = S2⁻¹ H S1, through `truth`.
+        let hs = |p: [f64; 2]| truth([p[0] * s1.0, p[1] * s1.1]).map(to_eval2);
+        let est = find_homography(&src_pts, &dst_pts, &o.ransac).map(|(h, _)| h);
+        geometry::corner_error_fn(est.as_ref(), &hs, w1, h1)
+    } else {
+        f64::NAN
+    };
     let mut r = PairResult {
         name: name.to_string(),
-        queries: queries.len(),
+        queries: qs.len(),
         with_truth: errors.iter().flatten().count(),
         textured: errors_text.iter().flatten().count(),
         ma: BTreeMap::new(),
         ma_text: BTreeMap::new(),
-        corner_error: corner_error(est.as_ref(), &hs, w1, h1),
+        corner_error: corner,
         matches_used: src_pts.len(),
     };
     for eta in MA_ETAS {
@@ -191,6 +214,58 @@ fn homography_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, h: &Homog
     Ok(r)
 }
 
+fn summarise(per: Vec<PairResult>, auc_thresholds: &[f64]) -> Report {
+    let mut r = Report { pairs: per.len(), ma: BTreeMap::new(), ma_text: BTreeMap::new(), auc: BTreeMap::new(), per_pair: vec![] };
+    for eta in MA_ETAS {
+        r.ma.insert(key(eta), mean_over_pairs(&per, |x| x.ma.get(&key(eta)).copied()));
+        r.ma_text.insert(key(eta), mean_over_pairs(&per, |x| x.ma_text.get(&key(eta)).copied()));
+    }
+    let errs: Vec<f64> = per.iter().map(|x| x.corner_error).collect();
+    for &t in auc_thresholds {
+        r.auc.insert(key(t), auc(&errs, t));
+    }
+    r.per_pair = per;
+    r
+}
+
+/// Middlebury stereo: ground truth `(x − d, y)`; MA and MA_text on the stride grid.
+pub fn stereo(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progress: impl FnMut(usize, usize)) -> Result<Report, EvalError> {
+    let pairs = datasets::middlebury(root)?;
+    let mut per = Vec::new();
+    for (i, p) in pairs.iter().enumerate() {
+        progress(i, pairs.len());
+        let (src, tgt) = (load_image(&p.left)?, load_image(&p.right)?);
+        let d = &p.disparity;
+        // The disparity map may be at another resolution than the images (scaled with it).
+        let (fx, fy) = (d.width as f64 / src.width() as f64, d.height as f64 / src.height() as f64);
+        let truth = |q: [f64; 2]| {
+            let (x, y) = ((q[0] * fx).round() as usize, (q[1] * fy).round() as usize);
+            d.at(x.min(d.width - 1), y.min(d.height - 1)).map(|v| [q[0] - v as f64 / fx, q[1]])
+        };
+        per.push(evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Grid, false, &mut predictor, o)?);
+    }
+    progress(pairs.len(), pairs.len());
+    Ok(summarise(per, &[]))
+}
+
+/// WxBS: the hand-labelled source points are the queries, their partners the ground truth.
+pub fn sparse(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progress: impl FnMut(usize, usize)) -> Result<Report, EvalError> {
+    let pairs = datasets::wxbs(root)?;
+    let mut per = Vec::new();
+    for (i, p) in pairs.iter().enumerate() {
+        progress(i, pairs.len());
+        let (src, tgt) = (load_image(&p.source)?, load_image(&p.target)?);
+        let corrs = &p.corrs;
+        // Ground truth of a point: the labelled partner of the labelled point within 0.5 px.
+        let truth = |q: [f64; 2]| corrs.iter().find(|c| geometry::dist(c.0, q) <= 0.5).map(|c| c.1);
+        let pts: Vec<[f64; 2]> = corrs.iter().map(|c| c.0).collect();
+        let inside: Vec<[f64; 2]> = pts.into_iter().filter(|q| q[0] >= 0.0 && q[1] >= 0.0 && q[0] < src.width() as f64 && q[1] < src.height() as f64).collect();
+        per.push(evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Points(&inside), false, &mut predictor, o)?);
+    }
+    progress(pairs.len(), pairs.len());
+    Ok(summarise(per, &[]))
+}
+
 impl Report {
     /// A table like the paper's.
     pub fn table(&self, title: &str) -> String {
@@ -202,6 +277,9 @@ impl Report {
         let aucs: Vec<String> = self.auc.keys().cloned().collect();
         let mut aucs_sorted = aucs.clone();
         aucs_sorted.sort_by(|a, b| a.parse::<f64>().unwrap_or(0.0).total_cmp(&b.parse::<f64>().unwrap_or(0.0)));
+        if self.auc.is_empty() {
+            return s;
+        }
         s.push_str(&format!(
             "AUC       {}\n",
             aucs_sorted.iter().map(|t| format!("@{t}: {:.3}  ", self.auc[t])).collect::<String>()
