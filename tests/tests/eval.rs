@@ -164,3 +164,53 @@ fn wxbs_loader_and_perfect_sparse_predictions() {
     assert!(datasets::wxbs(&root).unwrap_err().to_string().contains("corrs.txt"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn pose_loader_and_perfect_pose_predictions() {
+    use candle_core::{Device, Tensor};
+    let dir = std::env::temp_dir().join(format!("sam-eval-pose-{}", std::process::id()));
+    let root = dir.join("set");
+    std::fs::create_dir_all(root.join("images")).unwrap();
+    std::fs::create_dir_all(root.join("depth")).unwrap();
+    let (w, h) = (256usize, 192usize);
+    for (n, f) in [("a", "homography/graf/1.png"), ("b", "homography/graf/2.png")] {
+        let img = load_image(common::data_dir().join(f)).unwrap().resize_exact(w as u32, h as u32, image::imageops::FilterType::Triangle);
+        img.save(root.join("images").join(format!("{n}.png"))).unwrap();
+    }
+    // A wavy (non-planar) scene in view 0; view 1 moved 0.3 along x keeps each point's
+    // depth (4.2..5.8), so a constant 5.0 passes the 0.2 relative check everywhere.
+    let d0: Vec<f32> = (0..w * h).map(|i| 5.0 + 0.5 * ((i % w) as f32 / 20.0).sin() + 0.3 * ((i / w) as f32 / 15.0).cos()).collect();
+    let d1 = vec![5.0f32; w * h];
+    for (n, d) in [("a", d0.clone()), ("b", d1)] {
+        let t = Tensor::from_vec(d, (h, w), &Device::Cpu).unwrap();
+        Tensor::write_npz(&[("depth", &t)], root.join("depth").join(format!("{n}.npz"))).unwrap();
+    }
+    let (f, cx, cy) = (200.0, 128.0, 96.0);
+    let k = format!("{f} 0 {cx} 0 {f} {cy} 0 0 1");
+    std::fs::write(root.join("pairs.txt"), format!("a.png b.png 0 0 {k} {k} 1 0 0 0.3 0 1 0 0 0 0 1 0 0 0 0 1\n")).unwrap();
+    let pairs = datasets::superglue_pairs(&root).unwrap();
+    assert_eq!(pairs[0].t, [0.3, 0.0, 0.0]);
+    // Perfect predictions: back-project with the depth, move, project.
+    let mut csv = String::from("x_source,y_source,x_target,y_target\n");
+    for v in (0..h).step_by(6) {
+        for u in (0..w).step_by(6) {
+            let z = d0[v * w + u] as f64;
+            let (x, y) = ((u as f64 - cx) / f * z, (v as f64 - cy) / f * z);
+            let (u1, v1) = (f * (x + 0.3) / z + cx, f * y / z + cy);
+            csv.push_str(&format!("{u},{v},{u1},{v1}\n"));
+        }
+    }
+    let preds = dir.join("preds");
+    std::fs::create_dir_all(&preds).unwrap();
+    std::fs::write(preds.join(format!("{}.csv", pairs[0].name)), csv).unwrap();
+    let r = eval::pose(&root, Predictor::External(&preds), &EvalOptions::default(), |_, _| {}).unwrap();
+    assert!(r.per_pair[0].with_truth > 100);
+    assert!(r.ma.values().all(|&v| (v - 1.0).abs() < 1e-9), "{:?}", r.ma);
+    assert!(r.per_pair[0].error < 0.5, "pose error {}", r.per_pair[0].error);
+    assert!(r.auc["5"] > 0.9, "{:?}", r.auc);
+    // Malformed pairs files are named with their line.
+    std::fs::write(root.join("pairs.txt"), "a.png b.png 0 0 1 2 3\n").unwrap();
+    let e = datasets::superglue_pairs(&root).unwrap_err().to_string();
+    assert!(e.contains("pairs.txt") && e.contains("38 tokens"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

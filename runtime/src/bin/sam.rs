@@ -84,6 +84,8 @@ enum EvalKind {
     Stereo(EvalArgs),
     /// WxBS layout: <scene>/01.<ext>, 02.<ext>, corrs.txt; the labelled points are the queries.
     Sparse(EvalArgs),
+    /// SuperGlue pairs file: pairs.txt, images/, optional depth/<stem>.npz.
+    Pose(EvalArgs),
 }
 
 #[derive(clap::Args)]
@@ -381,6 +383,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
         EvalKind::Homography(a) => ("homography", a, |r, p, o, f| eval::homography(r, p, o, f)),
         EvalKind::Stereo(a) => ("stereo", a, |r, p, o, f| eval::stereo(r, p, o, f)),
         EvalKind::Sparse(a) => ("sparse", a, |r, p, o, f| eval::sparse(r, p, o, f)),
+        EvalKind::Pose(a) => ("pose", a, |r, p, o, f| eval::pose(r, p, o, f)),
     };
     let opts = EvalOptions { stride: a.stride, ..Default::default() };
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());

@@ -228,3 +228,81 @@ pub fn wxbs(root: &Path) -> Result<Vec<SparsePair>, DatasetError> {
     }
     Ok(out)
 }
+
+/// One SuperGlue-format pose pair (`pairs.txt`, 38 tokens): intrinsics at the original
+/// resolution, `X1 = R·X0 + t`, optional depth maps.
+#[derive(Debug, Clone)]
+pub struct PosePair {
+    pub name: String,
+    pub source: PathBuf,
+    pub target: PathBuf,
+    pub k0: [f64; 9],
+    pub k1: [f64; 9],
+    pub r: [f64; 9],
+    pub t: [f64; 3],
+    pub depth0: Option<PathBuf>,
+    pub depth1: Option<PathBuf>,
+}
+
+/// `ROOT/pairs.txt` with images in `ROOT/images/` and optional `ROOT/depth/<stem>.npz`.
+pub fn superglue_pairs(root: &Path) -> Result<Vec<PosePair>, DatasetError> {
+    let list = root.join("pairs.txt");
+    let text = std::fs::read_to_string(&list).map_err(|e| malformed(&list, e.to_string()))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let tok: Vec<&str> = line.split_whitespace().collect();
+        if tok.is_empty() {
+            continue;
+        }
+        if tok.len() != 38 {
+            return Err(malformed(&list, format!("line {}: 38 tokens expected, found {}", i + 1, tok.len())));
+        }
+        let nums: Vec<f64> = tok[2..].iter().map(|t| t.parse::<f64>()).collect::<Result<_, _>>().map_err(|_| malformed(&list, format!("line {}: a number is malformed", i + 1)))?;
+        if nums[0] != 0.0 || nums[1] != 0.0 {
+            return Err(malformed(&list, format!("line {}: rotated pairs (EXIF rotation tokens) are not supported", i + 1)));
+        }
+        let k0 = std::array::from_fn(|j| nums[2 + j]);
+        let k1 = std::array::from_fn(|j| nums[11 + j]);
+        let m = &nums[20..36];
+        let r = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+        let t = [m[3], m[7], m[11]];
+        let img = |n: &str| {
+            let p = root.join("images").join(n);
+            if p.exists() { Ok(p) } else { Err(malformed(&list, format!("line {}: image {} not found", i + 1, p.display()))) }
+        };
+        let depth = |n: &str| {
+            let stem = Path::new(n).file_stem().unwrap_or_default().to_string_lossy().to_string();
+            let p = root.join("depth").join(format!("{stem}.npz"));
+            p.exists().then_some(p)
+        };
+        out.push(PosePair {
+            name: format!("{}-{}", Path::new(tok[0]).file_stem().unwrap_or_default().to_string_lossy(), Path::new(tok[1]).file_stem().unwrap_or_default().to_string_lossy()),
+            source: img(tok[0])?,
+            target: img(tok[1])?,
+            k0,
+            k1,
+            r,
+            t,
+            depth0: depth(tok[0]),
+            depth1: depth(tok[1]),
+        });
+    }
+    if out.is_empty() {
+        return Err(DatasetError::Empty { path: list.display().to_string() });
+    }
+    Ok(out)
+}
+
+/// A depth map from a numpy `.npz` with key `depth` (float32 H×W, 0 = unknown).
+pub fn read_depth(path: &Path) -> Result<Disparity, DatasetError> {
+    let arrays = candle_core::Tensor::read_npz(path).map_err(|e| malformed(path, e.to_string()))?;
+    let (_, t) = arrays.into_iter().find(|(n, _)| n == "depth" || n == "depth.npy").ok_or_else(|| malformed(path, "no array `depth`"))?;
+    let (h, w) = t.dims2().map_err(|_| malformed(path, format!("depth is {:?}, expected H x W", t.dims())))?;
+    let data: Vec<f32> = t
+        .to_dtype(candle_core::DType::F32)
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1())
+        .map_err(|e| malformed(path, e.to_string()))?;
+    // Zero is unknown: store it as infinite, like the stereo maps.
+    Ok(Disparity { width: w, height: h, data: data.into_iter().map(|v| if v > 0.0 { v } else { f32::INFINITY }).collect() })
+}

@@ -95,6 +95,96 @@ pub fn corner_error_fn(est: Option<&Homography>, gt: &dyn Fn([f64; 2]) -> Option
     s / 4.0
 }
 
+/// A relative pose `X1 = R·X0 + t` (row-major R).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    pub r: [f64; 9],
+    pub t: [f64; 3],
+}
+
+fn mat_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
+    [m[0] * v[0] + m[1] * v[1] + m[2] * v[2], m[3] * v[0] + m[4] * v[1] + m[5] * v[2], m[6] * v[0] + m[7] * v[1] + m[8] * v[2]]
+}
+
+/// `K⁻¹ [x, y, 1]` for an upper-triangular pinhole `K` (row-major).
+pub fn normalise(k: &[f64; 9], p: [f64; 2]) -> [f64; 2] {
+    let y = (p[1] - k[5]) / k[4];
+    [(p[0] - k[2] - k[1] * y) / k[0], y]
+}
+
+/// Depths `(λ0, λ1)` with `λ1·x1 ≈ R·λ0·x0 + t` (least squares), normalised points.
+fn depths(p: &Pose, x0: [f64; 2], x1: [f64; 2]) -> (f64, f64) {
+    let a = mat_vec(&p.r, [x0[0], x0[1], 1.0]);
+    let b = [-x1[0], -x1[1], -1.0];
+    // Solve [a b] [λ0 λ1]ᵀ = -t.
+    let (aa, ab, bb) = (a.iter().map(|v| v * v).sum::<f64>(), a.iter().zip(&b).map(|(x, y)| x * y).sum::<f64>(), b.iter().map(|v| v * v).sum::<f64>());
+    let (at, bt) = (-a.iter().zip(&p.t).map(|(x, y)| x * y).sum::<f64>(), -b.iter().zip(&p.t).map(|(x, y)| x * y).sum::<f64>());
+    let det = aa * bb - ab * ab;
+    if det.abs() < 1e-15 {
+        return (0.0, 0.0);
+    }
+    ((at * bb - ab * bt) / det, (aa * bt - ab * at) / det)
+}
+
+/// LoFTR's pose estimation: the essential matrix by RANSAC (kornia-3d's 5-point solver,
+/// Sampson distance, `threshold` pixels), then the decomposition with the most inliers in
+/// front of both cameras. `None` under 5 matches or without a model.
+pub fn estimate_pose(x0: &[[f64; 2]], x1: &[[f64; 2]], k0: &[f64; 9], k1: &[f64; 9], threshold: f64, seed: u64) -> Option<(Pose, usize)> {
+    use kornia_3d::pose::{decompose_essential, essential_from_fundamental, ransac_essential_5pt, ransac_fundamental, RansacParams};
+    if x0.len() < 5 || x0.len() != x1.len() {
+        return None;
+    }
+    let km = |k: &[f64; 9]| Mat3F64::from_cols_array(&[k[0], k[3], k[6], k[1], k[4], k[7], k[2], k[5], k[8]]);
+    let p0: Vec<Vec2F64> = x0.iter().map(|p| Vec2F64::new(p[0], p[1])).collect();
+    let p1: Vec<Vec2F64> = x1.iter().map(|p| Vec2F64::new(p[0], p[1])).collect();
+    let params = RansacParams { max_iterations: 1000, threshold, min_inliers: 5, random_seed: Some(seed), refit: false };
+    let (m0, m1) = (km(k0), km(k1));
+    // kornia's 5-point RANSAC fails on some exact configurations (pure translation without
+    // rotation, seen in tests); the 8-point fundamental matrix then gives the essential one.
+    let (e, inliers) = match ransac_essential_5pt(&p0, &p1, &m0, &m1, &params) {
+        Ok(r) => (r.model, r.inliers),
+        Err(_) => {
+            let r = ransac_fundamental(&p0, &p1, &params).ok()?;
+            (essential_from_fundamental(&r.model, &m0, &m1), r.inliers)
+        }
+    };
+    let res = (e, inliers);
+    let cands = decompose_essential(&res.0)?;
+    let n0: Vec<[f64; 2]> = x0.iter().map(|&p| normalise(k0, p)).collect();
+    let n1: Vec<[f64; 2]> = x1.iter().map(|&p| normalise(k1, p)).collect();
+    let mut best: Option<(Pose, usize)> = None;
+    for (r, t) in cands {
+        let pose = Pose { r: to_rows(&r), t: [t.x, t.y, t.z] };
+        let good = (0..n0.len()).filter(|&i| res.1[i]).filter(|&i| {
+            let (l0, l1) = depths(&pose, n0[i], n1[i]);
+            l0 > 0.0 && l1 > 0.0
+        }).count();
+        if best.as_ref().is_none_or(|b| good > b.1) {
+            best = Some((pose, good));
+        }
+    }
+    best
+}
+
+/// Angle between two directions, degrees.
+fn angle(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+    let na = a.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let nb = b.iter().map(|v| v * v).sum::<f64>().sqrt();
+    (dot / (na * nb).max(1e-15)).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// LoFTR's `relative_pose_error`: rotation angle of `R_gtᵀ R`, translation direction
+/// angle folded to [0, 90], in degrees; the pose error is their maximum.
+pub fn pose_error(gt: &Pose, est: &Pose) -> (f64, f64) {
+    let t = angle(gt.t, est.t);
+    let t = t.min(180.0 - t);
+    // trace(R_gtᵀ R_est)
+    let tr: f64 = (0..3).map(|i| (0..3).map(|k| gt.r[k * 3 + i] * est.r[k * 3 + i]).sum::<f64>()).sum();
+    let r = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    (r, t)
+}
+
 /// `a · b` of row-major 3×3 matrices.
 pub fn mul(a: &Homography, b: &Homography) -> Homography {
     let mut o = [0.0; 9];
@@ -142,6 +232,36 @@ mod tests {
         let kept_outliers = inl[..120].iter().filter(|&&i| i).count();
         assert!(kept_outliers < 10, "{kept_outliers} outliers kept");
         assert!(inl[120..].iter().filter(|&&i| i).count() > 170);
+    }
+
+    #[test]
+    fn essential_pose_on_synthetic_geometry() {
+        let mut rng = SplitMix::new(5);
+        let k = [500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0];
+        let (a, b) = (0.1f64, -0.05f64);
+        let r = [a.cos(), 0.0, a.sin(), 0.0, 1.0, 0.0, -a.sin(), 0.0, a.cos()];
+        let rx = [1.0, 0.0, 0.0, 0.0, b.cos(), -b.sin(), 0.0, b.sin(), b.cos()];
+        let gt = Pose { r: mul(&rx, &r), t: [0.8, 0.1, 0.2] };
+        let (mut x0, mut x1) = (Vec::new(), Vec::new());
+        for i in 0..200 {
+            let p = [rng.uniform() * 4.0 - 2.0, rng.uniform() * 3.0 - 1.5, 4.0 + rng.uniform() * 6.0];
+            let q = mat_vec(&gt.r, p);
+            let q = [q[0] + gt.t[0], q[1] + gt.t[1], q[2] + gt.t[2]];
+            let proj = |v: [f64; 3]| [k[0] * v[0] / v[2] + k[2], k[4] * v[1] / v[2] + k[5]];
+            let (mut u, v) = (proj(p), proj(q));
+            if i < 40 {
+                u = [rng.uniform() * 640.0, rng.uniform() * 480.0]; // outliers
+            } else {
+                u = [u[0] + rng.normal() * 0.2, u[1] + rng.normal() * 0.2];
+            }
+            x0.push(u);
+            x1.push(v);
+        }
+        let (est, _) = estimate_pose(&x0, &x1, &k, &k, 0.5, 0).unwrap();
+        let (er, et) = pose_error(&gt, &est);
+        assert!(er < 0.5 && et < 2.0, "rotation error {er}, translation error {et}");
+        assert!(estimate_pose(&x0[..4], &x1[..4], &k, &k, 0.5, 0).is_none());
+        assert_eq!(pose_error(&gt, &gt), (0.0, 0.0));
     }
 
     #[test]

@@ -66,8 +66,10 @@ pub struct PairResult {
     pub textured: usize,
     pub ma: BTreeMap<String, f64>,
     pub ma_text: BTreeMap<String, f64>,
-    /// Mean corner error at the evaluation resolution (infinite on failure).
-    pub corner_error: f64,
+    /// The pair's geometric error: mean corner error at the evaluation resolution
+    /// (homography, px) or max(rotation, translation) error (pose, degrees); infinite on
+    /// failure, NaN where the study has none.
+    pub error: f64,
     pub matches_used: usize,
 }
 
@@ -123,14 +125,14 @@ enum Queries<'a> {
 
 fn homography_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, h: &Homography, predictor: &mut Predictor, o: &EvalOptions) -> Result<PairResult, EvalError> {
     let truth = |p: [f64; 2]| geometry::apply(h, p);
-    evaluate_pair(name, src, tgt, &truth, Queries::Grid, true, predictor, o)
+    Ok(evaluate_pair(name, src, tgt, &truth, Queries::Grid, true, predictor, o)?.0)
 }
 
 /// One pair: predictions for the queries, errors at the evaluation resolution against the
 /// ground truth (inside the target only), MA, MA_text and, with `homography`, the corner
 /// error of the estimated homography.
 #[allow(clippy::too_many_arguments)]
-fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Truth, queries: Queries, homography: bool, predictor: &mut Predictor, o: &EvalOptions) -> Result<PairResult, EvalError> {
+fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Truth, queries: Queries, homography: bool, predictor: &mut Predictor, o: &EvalOptions) -> Result<(PairResult, Vec<[f64; 2]>, Vec<[f64; 2]>), EvalError> {
     let (w1, h1) = eval_size(src.width(), src.height(), o.short_side);
     let (w2, h2) = eval_size(tgt.width(), tgt.height(), o.short_side);
     let s1 = (src.width() as f64 / w1 as f64, src.height() as f64 / h1 as f64);
@@ -171,6 +173,7 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
     let mut errors = Vec::with_capacity(qs.len());
     let mut errors_text = Vec::new();
     let (mut src_pts, mut dst_pts) = (Vec::new(), Vec::new());
+    let (mut src_orig, mut dst_orig) = (Vec::new(), Vec::new());
     for ((q, p), &k) in qs.iter().zip(&preds).zip(&keep) {
         let (qe, pe) = (to_eval1(*q), to_eval2(*p));
         let gt = truth(*q).map(to_eval2).filter(|g| g[0] >= 0.0 && g[1] >= 0.0 && g[0] <= w2 as f64 - 1.0 && g[1] <= h2 as f64 - 1.0);
@@ -183,6 +186,8 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
         if k {
             src_pts.push(qe);
             dst_pts.push(pe);
+            src_orig.push(*q);
+            dst_orig.push(*p);
         }
     }
     let corner = if homography {
@@ -200,7 +205,7 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
         textured: errors_text.iter().flatten().count(),
         ma: BTreeMap::new(),
         ma_text: BTreeMap::new(),
-        corner_error: corner,
+        error: corner,
         matches_used: src_pts.len(),
     };
     for eta in MA_ETAS {
@@ -211,7 +216,7 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
             r.ma_text.insert(key(eta), v);
         }
     }
-    Ok(r)
+    Ok((r, src_orig, dst_orig))
 }
 
 fn summarise(per: Vec<PairResult>, auc_thresholds: &[f64]) -> Report {
@@ -220,7 +225,7 @@ fn summarise(per: Vec<PairResult>, auc_thresholds: &[f64]) -> Report {
         r.ma.insert(key(eta), mean_over_pairs(&per, |x| x.ma.get(&key(eta)).copied()));
         r.ma_text.insert(key(eta), mean_over_pairs(&per, |x| x.ma_text.get(&key(eta)).copied()));
     }
-    let errs: Vec<f64> = per.iter().map(|x| x.corner_error).collect();
+    let errs: Vec<f64> = per.iter().map(|x| x.error).collect();
     for &t in auc_thresholds {
         r.auc.insert(key(t), auc(&errs, t));
     }
@@ -242,7 +247,7 @@ pub fn stereo(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progre
             let (x, y) = ((q[0] * fx).round() as usize, (q[1] * fy).round() as usize);
             d.at(x.min(d.width - 1), y.min(d.height - 1)).map(|v| [q[0] - v as f64 / fx, q[1]])
         };
-        per.push(evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Grid, false, &mut predictor, o)?);
+        per.push(evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Grid, false, &mut predictor, o)?.0);
     }
     progress(pairs.len(), pairs.len());
     Ok(summarise(per, &[]))
@@ -260,10 +265,62 @@ pub fn sparse(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progre
         let truth = |q: [f64; 2]| corrs.iter().find(|c| geometry::dist(c.0, q) <= 0.5).map(|c| c.1);
         let pts: Vec<[f64; 2]> = corrs.iter().map(|c| c.0).collect();
         let inside: Vec<[f64; 2]> = pts.into_iter().filter(|q| q[0] >= 0.0 && q[1] >= 0.0 && q[0] < src.width() as f64 && q[1] < src.height() as f64).collect();
-        per.push(evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Points(&inside), false, &mut predictor, o)?);
+        per.push(evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Points(&inside), false, &mut predictor, o)?.0);
     }
     progress(pairs.len(), pairs.len());
     Ok(summarise(per, &[]))
+}
+
+pub const POSE_AUC: [f64; 3] = [5.0, 10.0, 20.0];
+
+/// Relative pose (SuperGlue pairs file, LoFTR protocol): MA against the depth warp with
+/// LoFTR's 0.2 relative depth check (when both depth maps exist), the essential matrix by
+/// RANSAC at 0.5 px on the mutual matches, the pose error max(R, t), AUC@5/10/20°.
+pub fn pose(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progress: impl FnMut(usize, usize)) -> Result<Report, EvalError> {
+    let pairs = datasets::superglue_pairs(root)?;
+    let mut per = Vec::new();
+    for (i, p) in pairs.iter().enumerate() {
+        progress(i, pairs.len());
+        let (src, tgt) = (load_image(&p.source)?, load_image(&p.target)?);
+        let depths = match (&p.depth0, &p.depth1) {
+            (Some(a), Some(b)) => Some((datasets::read_depth(a)?, datasets::read_depth(b)?)),
+            _ => None,
+        };
+        let gt = geometry::Pose { r: p.r, t: p.t };
+        let truth = |q: [f64; 2]| -> Option<[f64; 2]> {
+            let (d0, d1) = depths.as_ref()?;
+            let z0 = d0.at((q[0].round() as usize).min(d0.width - 1), (q[1].round() as usize).min(d0.height - 1))? as f64;
+            let n = geometry::normalise(&p.k0, q);
+            let x = [n[0] * z0, n[1] * z0, z0];
+            let r = &p.r;
+            let x1 = [
+                r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + p.t[0],
+                r[3] * x[0] + r[4] * x[1] + r[5] * x[2] + p.t[1],
+                r[6] * x[0] + r[7] * x[1] + r[8] * x[2] + p.t[2],
+            ];
+            if x1[2] <= 0.0 {
+                return None;
+            }
+            let k = &p.k1;
+            let u = [k[0] * x1[0] / x1[2] + k[1] * x1[1] / x1[2] + k[2], k[4] * x1[1] / x1[2] + k[5]];
+            if u[0] < 0.0 || u[1] < 0.0 || u[0] > d1.width as f64 - 1.0 || u[1] > d1.height as f64 - 1.0 {
+                return None;
+            }
+            let z1 = d1.at(u[0].round() as usize, u[1].round() as usize)? as f64;
+            ((z1 - x1[2]).abs() / z1 < 0.2).then_some(u)
+        };
+        let (mut r, x0, x1) = evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Grid, false, &mut predictor, o)?;
+        r.error = match geometry::estimate_pose(&x0, &x1, &p.k0, &p.k1, 0.5, o.ransac.seed) {
+            Some((est, _)) => {
+                let (er, et) = geometry::pose_error(&gt, &est);
+                er.max(et)
+            }
+            None => f64::INFINITY,
+        };
+        per.push(r);
+    }
+    progress(pairs.len(), pairs.len());
+    Ok(summarise(per, &POSE_AUC))
 }
 
 impl Report {
@@ -302,7 +359,7 @@ impl Report {
                 "textured": p.textured,
                 "ma": p.ma,
                 "ma_text": p.ma_text,
-                "corner_error": num(p.corner_error),
+                "error": num(p.error),
                 "matches_used": p.matches_used,
             })).collect::<Vec<_>>(),
         })
