@@ -379,7 +379,8 @@ fn matcher(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mut
 
 fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     use sam_runtime::eval::{self, EvalOptions, Predictor};
-    let (what, a, run): (&str, EvalArgs, fn(&std::path::Path, Predictor, &EvalOptions, &mut dyn FnMut(usize, usize)) -> Result<eval::Report, eval::EvalError>) = match kind {
+    type Study = fn(&std::path::Path, Predictor, &EvalOptions, &mut dyn FnMut(usize, usize)) -> Result<eval::Report, eval::EvalError>;
+    let (what, a, run): (&str, EvalArgs, Study) = match kind {
         EvalKind::Homography(a) => ("homography", a, |r, p, o, f| eval::homography(r, p, o, f)),
         EvalKind::Stereo(a) => ("stereo", a, |r, p, o, f| eval::stereo(r, p, o, f)),
         EvalKind::Sparse(a) => ("sparse", a, |r, p, o, f| eval::sparse(r, p, o, f)),

@@ -117,6 +117,9 @@ pub fn homography(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut pr
 /// Ground truth of a source point (original pixels) in the target (original pixels).
 type Truth<'a> = &'a dyn Fn([f64; 2]) -> Option<[f64; 2]>;
 
+/// Points in pixels.
+type Points = Vec<[f64; 2]>;
+
 /// Queries: the stride grid of the evaluation-resolution source, or given points.
 enum Queries<'a> {
     Grid,
@@ -132,7 +135,7 @@ fn homography_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, h: &Homog
 /// ground truth (inside the target only), MA, MA_text and, with `homography`, the corner
 /// error of the estimated homography.
 #[allow(clippy::too_many_arguments)]
-fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Truth, queries: Queries, homography: bool, predictor: &mut Predictor, o: &EvalOptions) -> Result<(PairResult, Vec<[f64; 2]>, Vec<[f64; 2]>), EvalError> {
+fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Truth, queries: Queries, homography: bool, predictor: &mut Predictor, o: &EvalOptions) -> Result<(PairResult, Points, Points), EvalError> {
     let (w1, h1) = eval_size(src.width(), src.height(), o.short_side);
     let (w2, h2) = eval_size(tgt.width(), tgt.height(), o.short_side);
     let s1 = (src.width() as f64 / w1 as f64, src.height() as f64 / h1 as f64);
