@@ -264,21 +264,34 @@ fn train(a: TrainArgs) -> Result<(), String> {
     };
     let start = std::time::Instant::now();
     let first = tr.step;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let bar = indicatif::ProgressBar::new(a.steps).with_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {eta}").unwrap_or(indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(tr.step);
     while tr.step < a.steps {
         let step = tr.step;
         let loss = tr.train_step(&photos).map_err(|e| e.to_string())?;
         rows.push((step, loss));
+        bar.set_position(tr.step);
         if (step + 1) % 25 == 0 {
             let rate = (tr.step - first) as f64 / start.elapsed().as_secs_f64();
             let recent = &rows[rows.len().saturating_sub(25)..];
             let mean = recent.iter().map(|r| r.1).sum::<f32>() / recent.len() as f32;
-            eprintln!("step {} loss {mean:.4} lr {:.2e} {rate:.2} pairs/s", tr.step, tr.cfg.lr_at(step));
-            let _ = std::io::stderr().flush();
+            let line = format!("step {} loss {mean:.4} lr {:.2e} {rate:.2} pairs/s", tr.step, tr.cfg.lr_at(step));
+            if tty {
+                bar.set_message(line);
+            } else {
+                // Logs (not a terminal): one line every 25 steps.
+                eprintln!("{line}");
+                let _ = std::io::stderr().flush();
+            }
         }
         if tr.step % a.checkpoint_every == 0 {
             save(&tr, &rows)?;
         }
     }
+    bar.finish_and_clear();
     save(&tr, &rows)
 }
 
@@ -387,13 +400,16 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
         EvalKind::Pose(a) => ("pose", a, |r, p, o, f| eval::pose(r, p, o, f)),
     };
     let opts = EvalOptions { stride: a.stride, ..Default::default() };
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    // Drawn on a terminal only (indicatif hides it otherwise).
+    let bar = indicatif::ProgressBar::new(0).with_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} pairs {elapsed}").unwrap_or(indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!("eval {what}"));
     let mut progress = |i: usize, n: usize| {
-        if tty {
-            eprint!("\rpair {i}/{n}");
-            if i == n {
-                eprintln!();
-            }
+        bar.set_length(n as u64);
+        bar.set_position(i as u64);
+        if i == n {
+            bar.finish_and_clear();
         }
     };
     let report = match &a.predictions {
