@@ -83,3 +83,29 @@ fn cli_match_writes_json_csv_and_a_figure() {
     assert!(!out.status.success() && err.contains("/no/such.png"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn cli_maps_draws_the_diagnostic_figure() {
+    let spec = sam_spec::Spec::from_toml_str(&include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 192")).unwrap();
+    let dir = std::env::temp_dir().join(format!("sam-cli-maps-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let wpath = dir.join("w.safetensors");
+    sam_runtime::weights::init(&spec, 4).save("sam-tiny", &wpath).unwrap();
+    let spath = dir.join("spec.toml");
+    std::fs::write(&spath, include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 192")).unwrap();
+    let (a, b) = (data_dir().join("homography/boat/1.png"), data_dir().join("homography/boat/2.png"));
+    let png = dir.join("maps.png");
+    let run = |q: &str| {
+        Command::new(env!("CARGO_BIN_EXE_sam"))
+            .arg("maps").arg(&a).arg(&b).args(["--query", q, "--out"]).arg(&png).arg("--weights").arg(&wpath).arg("--spec").arg(&spath)
+            .output().unwrap()
+    };
+    let out = run("400,300");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let img = image::open(&png).unwrap();
+    assert!(img.width() > 1000 && img.height() > 400);
+    let out = run("4000,300");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("outside"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -25,6 +25,10 @@ enum Command {
     /// Match two images: query points (a grid or a file) in the source, their
     /// correspondents in the target.
     Match(MatchArgs),
+    /// The paper's diagnostic maps for one query: the map from the visual half next to the
+    /// one from the positional half (before the output cross-attention), and the average
+    /// query map next to the average latent map.
+    Maps(MapsArgs),
     /// Time the generated engine against the candle reference on a real pair.
     Bench(BenchArgs),
     /// Weights files.
@@ -37,6 +41,21 @@ enum Command {
         #[command(subcommand)]
         kind: EvalKind,
     },
+}
+
+#[derive(clap::Args)]
+struct MapsArgs {
+    source: PathBuf,
+    target: PathBuf,
+    /// The query, `x,y` in source pixels.
+    #[arg(long)]
+    query: String,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    #[arg(long)]
+    spec: Option<String>,
 }
 
 #[derive(clap::Args)]
@@ -428,6 +447,75 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     Ok(())
 }
 
+fn maps_cmd(a: MapsArgs) -> Result<(), String> {
+    use candle_core::{Device, Tensor, D};
+    use sam_runtime::pipeline::{load_image, prepare};
+    use sam_runtime::viz::{draw_maps, Heat};
+    let (spec, weights) = match &a.weights {
+        Some(p) => {
+            let spec = load_spec(a.spec.as_deref().unwrap_or("sam-tiny"))?;
+            let w = sam_runtime::weights::Weights::load(&spec, p).map_err(|e| e.to_string())?;
+            (spec, w)
+        }
+        None => {
+            let (spec, bytes) = sam_runtime::pipeline::default_model().ok_or("this build has no default model: pass --weights FILE")?;
+            let w = sam_runtime::weights::Weights::from_bytes(&spec, bytes).map_err(|e| e.to_string())?;
+            (spec, w)
+        }
+    };
+    let (x, y) = a.query.split_once(',').ok_or("--query is x,y")?;
+    let q: [f32; 2] = [x.trim().parse().map_err(|_| "--query x")?, y.trim().parse().map_err(|_| "--query y")?];
+    let (src, tgt) = (load_image(&a.source).map_err(|e| e.to_string())?, load_image(&a.target).map_err(|e| e.to_string())?);
+    if !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] < src.width() as f32 && q[1] < src.height() as f32) {
+        return Err(format!("query ({}, {}) is outside the {}x{} source image", q[0], q[1], src.width(), src.height()));
+    }
+    let (ps, pt) = (prepare(&spec, &src, "source").map_err(|e| e.to_string())?, prepare(&spec, &tgt, "target").map_err(|e| e.to_string())?);
+    let dev = Device::Cpu;
+    let vb = sam_runtime::reference::var_builder(&weights, &dev).map_err(|e| e.to_string())?;
+    let sam = sam_runtime::reference::Sam::new(vb, &spec).map_err(|e| e.to_string())?;
+    let t = |p: &sam_runtime::pipeline::Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &dev).map_err(|e| e.to_string());
+    // The query first, then a stride grid for the average query map (the paper used 64).
+    let qn = [((q[0] as f64 / ps.scale_x).round() as usize).min(ps.width - 1), ((q[1] as f64 / ps.scale_y).round() as usize).min(ps.height - 1)];
+    let n = spec.latent.queries.min(64);
+    let step = (((ps.width * ps.height) as f64 / n as f64).sqrt().ceil() as usize).max(1);
+    let mut queries = vec![qn];
+    'grid: for yy in (step / 2..ps.height).step_by(step) {
+        for xx in (step / 2..ps.width).step_by(step) {
+            if queries.len() >= n {
+                break 'grid;
+            }
+            queries.push([xx, yy]);
+        }
+    }
+    let err = |e: candle_core::Error| e.to_string();
+    let (_, et, out) = sam.forward(&t(&ps)?, &t(&pt)?, &queries).map_err(err)?;
+    let d = spec.d_model();
+    let hq = out.stack.queries.get(0).map_err(err)?;
+    let half = |v: &Tensor, off: usize| v.narrow(D::Minus1, off, d / 2);
+    let vis = et.tokens.narrow(1, 0, d / 2).map_err(err)?.matmul(&half(&hq, 0).map_err(err)?.unsqueeze(1).map_err(err)?).map_err(err)?;
+    let pos = et.tokens.narrow(1, d / 2, d / 2).map_err(err)?.matmul(&half(&hq, d / 2).map_err(err)?.unsqueeze(1).map_err(err)?).map_err(err)?;
+    let avg_q = out.maps.mean(0).map_err(err)?;
+    let m = spec.latent.latents;
+    let last = out.stack.layers.last().ok_or("no latent layers")?;
+    let v = |t: Tensor| -> Result<Vec<f32>, String> { t.flatten_all().and_then(|t| t.to_vec1()).map_err(err) };
+    let (gh, gw) = et.grid();
+    let (vis, pos, avg_q) = (v(vis)?, v(pos)?, v(avg_q)?);
+    let mut heats = vec![
+        Heat { title: "visual half", values: &vis, gw, gh },
+        Heat { title: "positional half", values: &pos, gw, gh },
+        Heat { title: "query average", values: &avg_q, gw, gh },
+    ];
+    let avg_l;
+    if m > 0 {
+        avg_l = v(last.narrow(0, 0, m).map_err(err)?.matmul(&out.stack.target_out.t().map_err(err)?).map_err(err)?.mean(0).map_err(err)?)?;
+        heats.push(Heat { title: "latent average", values: &avg_l, gw, gh });
+    }
+    let img = draw_maps(&src, &tgt, q, &heats, 360);
+    img.save(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
 fn bench_cmd(a: BenchArgs) -> Result<(), String> {
     if a.variant != "f32" {
         return Err(format!("variant `{}` is not built: this build has f32 only", a.variant));
@@ -460,6 +548,7 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Match(a) => match_cmd(a),
         Command::Eval { kind } => eval_cmd(kind),
         Command::Bench(a) => bench_cmd(a),
+        Command::Maps(a) => maps_cmd(a),
         Command::Weights { command: WeightsCommand::Combine { matcher, refinement, out, spec } } => {
             use sam_runtime::weights::Weights;
             let spec = load_spec(&spec)?;

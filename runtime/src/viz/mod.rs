@@ -98,3 +98,71 @@ pub fn draw_matches(src: &DynamicImage, tgt: &DynamicImage, m: &Matches, colour:
     font::text(&mut img, 20 + bar_w, y0, &label, Rgb([0, 0, 0]));
     img
 }
+
+/// One heat map on the token grid (`gw × gh`, row-major), drawn over a grey image.
+pub struct Heat<'a> {
+    pub title: &'a str,
+    pub values: &'a [f32],
+    pub gw: usize,
+    pub gh: usize,
+}
+
+fn panel(img: &DynamicImage, w: u32, h: u32, heat: Option<&Heat>) -> RgbImage {
+    let grey = img.resize_exact(w, h, FilterType::Triangle).to_luma8();
+    let mut out = RgbImage::from_fn(w, h, |x, y| {
+        let g = grey.get_pixel(x, y).0[0];
+        Rgb([g, g, g])
+    });
+    if let Some(hm) = heat {
+        let (lo, hi) = hm.values.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+        let mut best = (0, f32::MIN);
+        for (i, &v) in hm.values.iter().enumerate() {
+            if v > best.1 {
+                best = (i, v);
+            }
+        }
+        for y in 0..h {
+            for x in 0..w {
+                let (gx, gy) = ((x as usize * hm.gw) / w as usize, (y as usize * hm.gh) / h as usize);
+                let v = (hm.values[gy * hm.gw + gx] - lo) / (hi - lo).max(1e-9);
+                blend(&mut out, x as i64, y as i64, ramp(v), 0.6);
+            }
+        }
+        // The maximum: a white cross.
+        let (bx, by) = (((best.0 % hm.gw) as f32 + 0.5) * w as f32 / hm.gw as f32, ((best.0 / hm.gw) as f32 + 0.5) * h as f32 / hm.gh as f32);
+        cross(&mut out, bx, by, Rgb([255, 255, 255]));
+        font::text(&mut out, 4, 4, hm.title, Rgb([255, 255, 255]));
+    }
+    out
+}
+
+fn cross(img: &mut RgbImage, x: f32, y: f32, c: Rgb<u8>) {
+    for d in -6..=6 {
+        for t in -1..=1 {
+            blend(img, x as i64 + d, y as i64 + t, c, 1.0);
+            blend(img, x as i64 + t, y as i64 + d, c, 1.0);
+        }
+    }
+}
+
+/// The paper's diagnostic figure: the source with the query, the target, and heat maps
+/// on the target (two per row).
+pub fn draw_maps(src: &DynamicImage, tgt: &DynamicImage, query: [f32; 2], maps: &[Heat], width: u32) -> RgbImage {
+    let h = (width as f32 * tgt.height() as f32 / tgt.width() as f32) as u32;
+    let cols = 3u32;
+    let rows = (2 + maps.len() as u32).div_ceil(cols);
+    let gap = 6;
+    let mut out = RgbImage::from_pixel(cols * (width + gap), rows * (h + gap), Rgb([255, 255, 255]));
+    let mut s = panel(src, width, h, None);
+    cross(&mut s, query[0] * width as f32 / src.width() as f32, query[1] * h as f32 / src.height() as f32, Rgb([230, 30, 30]));
+    font::text(&mut s, 4, 4, "source", Rgb([255, 255, 255]));
+    let mut t = panel(tgt, width, h, None);
+    font::text(&mut t, 4, 4, "target", Rgb([255, 255, 255]));
+    let mut panels = vec![s, t];
+    panels.extend(maps.iter().map(|m| panel(tgt, width, h, Some(m))));
+    for (i, p) in panels.iter().enumerate() {
+        let (c, r) = (i as u32 % cols, i as u32 / cols);
+        image::imageops::overlay(&mut out, p, (c * (width + gap)) as i64, (r * (h + gap)) as i64);
+    }
+    out
+}
