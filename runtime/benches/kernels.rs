@@ -1,0 +1,135 @@
+//! Criterion benches: every engine kernel at the real shapes of both shipped specs (the
+//! table names the layer each shape comes from), next to the candle op the reference graph
+//! runs; and `match_grid` end to end. Save a baseline and compare against it:
+//!
+//! ```text
+//! cargo bench -p sam-runtime --bench kernels -- --save-baseline main
+//! cargo bench -p sam-runtime --bench kernels -- --baseline main
+//! ```
+
+use candle_core::{Device, Tensor, D};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use sam_runtime::engine::ops::{self, AttnScratch};
+use sam_runtime::engine::threads::{PerThread, Threads};
+use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
+use sam_runtime::kernels::{pack_b_transposed, packed_len, Isa, Panels};
+use sam_runtime::weights::SplitMix;
+
+fn rand(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = SplitMix::new(seed);
+    (0..n).map(|_| r.normal() as f32).collect()
+}
+
+/// (layer, rows, in, out)
+const LINEAR: [(&str, usize, usize, usize); 4] = [
+    ("sam latent q/k (1152 x 256 -> 256)", 1152, 256, 256),
+    ("sam mlp up (1152 x 256 -> 1024)", 1152, 256, 1024),
+    ("sam mlp down (1152 x 1024 -> 256)", 1152, 1024, 256),
+    ("sam-tiny latent q/k (288 x 128 -> 128)", 288, 128, 128),
+];
+
+/// (layer, queries, keys, D, heads)
+const ATTENTION: [(&str, usize, usize, usize, usize); 4] = [
+    ("sam input CA 1152q x 19200k", 1152, 19200, 256, 8),
+    ("sam self 1152 x 1152", 1152, 1152, 256, 8),
+    ("sam output CA 19200q x 1152k", 19200, 1152, 256, 8),
+    ("sam-tiny input CA 288q x 10800k", 288, 10800, 128, 4),
+];
+
+fn linear(c: &mut Criterion) {
+    let kern = Isa::detect().kernels().unwrap();
+    let th = Threads::new(0).unwrap();
+    let mut g = c.benchmark_group("linear");
+    g.sample_size(20);
+    for &(name, m, k, n) in &LINEAR {
+        let (x, w) = (rand(m * k, 1), rand(n * k, 2));
+        let lin = sam_runtime::engine::pack::Linear::new(&w, vec![0.0; n], n, k, kern.gemm.nr);
+        let mut y = vec![0.0; m * n];
+        g.throughput(Throughput::Elements((2 * m * n * k) as u64));
+        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::linear(&kern, &th, &lin, &x, k, m, &mut y, n)));
+        let (xt, wt) = (Tensor::from_slice(&x, (m, k), &Device::Cpu).unwrap(), Tensor::from_slice(&w, (n, k), &Device::Cpu).unwrap());
+        g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| xt.matmul(&wt.t().unwrap()).unwrap()));
+    }
+    g.finish();
+}
+
+fn attention(c: &mut Criterion) {
+    let kern = Isa::detect().kernels().unwrap();
+    let th = Threads::new(0).unwrap();
+    let mut g = c.benchmark_group("attention");
+    g.sample_size(10);
+    for &(name, nq, nk, d, heads) in &ATTENTION {
+        let (q, k, v) = (rand(nq * d, 3), rand(nk * d, 4), rand(nk * d, 5));
+        let (kl, vl) = ops::heads_len(&kern, nk, d, heads);
+        let (mut kp, mut vp) = (vec![0.0; kl], vec![0.0; vl]);
+        ops::pack_heads(&kern, &th, &k, &v, nk, d, heads, &mut kp, &mut vp);
+        let sc = PerThread::new(th.count(), || AttnScratch::new(d / heads));
+        let mut out = vec![0.0; nq * d];
+        g.throughput(Throughput::Elements((4 * nq * nk * d) as u64));
+        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::attention(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
+        if nq * nk <= 1152 * 1152 {
+            // candle's naive attention materialises the scores; only the small shape here.
+            let dh = d / heads;
+            let t = |x: &[f32], n: usize| Tensor::from_slice(x, (n, heads, dh), &Device::Cpu).unwrap().transpose(0, 1).unwrap().contiguous().unwrap();
+            let (qt, kt, vt) = (t(&q, nq), t(&k, nk), t(&v, nk));
+            g.bench_function(BenchmarkId::new("candle", name), |b| {
+                b.iter(|| {
+                    let s = (qt.matmul(&kt.t().unwrap()).unwrap() * (1.0 / (dh as f64).sqrt())).unwrap();
+                    candle_nn::ops::softmax(&s, D::Minus1).unwrap().matmul(&vt).unwrap()
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+fn correlation(c: &mut Criterion) {
+    let kern = Isa::detect().kernels().unwrap();
+    let th = Threads::new(0).unwrap();
+    let mut g = c.benchmark_group("correlate_argmax");
+    g.sample_size(10);
+    for &(name, lq, t, d) in &[("sam 1024 x 19200", 1024usize, 19200usize, 256usize), ("sam-tiny 256 x 10800", 256, 10800, 128)] {
+        let (q, h) = (rand(lq * d, 6), rand(t * d, 7));
+        let nr = kern.gemm.nr;
+        let mut hp = vec![0.0; packed_len(d, t, nr)];
+        pack_b_transposed(&mut hp, &h, d, t, d, nr);
+        let sc = PerThread::new(th.count(), || AttnScratch::new(32));
+        let mut best = vec![(0usize, 0f32); lq];
+        g.throughput(Throughput::Elements((2 * lq * t * d) as u64));
+        g.bench_function(BenchmarkId::new("engine", name), |b| {
+            b.iter(|| ops::correlate_argmax(&kern, &th, &q, lq, d, Panels::new(&hp, d, t, nr), 1.0, &mut best, None, &sc))
+        });
+        let (qt, ht) = (Tensor::from_slice(&q, (lq, d), &Device::Cpu).unwrap(), Tensor::from_slice(&h, (t, d), &Device::Cpu).unwrap());
+        g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| qt.matmul(&ht.t().unwrap()).unwrap().argmax(D::Minus1).unwrap()));
+    }
+    g.finish();
+}
+
+fn match_grid(c: &mut Criterion) {
+    let mut g = c.benchmark_group("match_grid");
+    g.sample_size(10);
+    let spec = sam_spec::Spec::shipped("sam-tiny").unwrap();
+    let eng = Engine::new(&spec, &sam_runtime::weights::init(&spec, 1), &EngineOptions::default()).unwrap();
+    let data = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/homography/graf");
+    let load = |f: &str| {
+        let img = sam_runtime::pipeline::load_image(data.join(f)).unwrap().resize_exact(640, 480, image::imageops::FilterType::Triangle);
+        sam_runtime::pipeline::prepare(&spec, &img, f).unwrap()
+    };
+    let (ps, pt) = (load("1.png"), load("2.png"));
+    let q: Vec<[usize; 2]> = (0..ps.height).step_by(8).flat_map(|y| (0..ps.width).step_by(8).map(move |x| [x, y])).collect();
+    let mut ws = eng.workspace();
+    let (mut es, mut et, mut out) = (EncodedImage::default(), EncodedImage::default(), BatchMatches::default());
+    g.bench_function("sam-tiny 640x480 stride 8", |b| {
+        b.iter(|| {
+            eng.encode(&ps, &mut ws, &mut es).unwrap();
+            eng.encode(&pt, &mut ws, &mut et).unwrap();
+            for chunk in q.chunks(spec.latent.queries) {
+                eng.match_batch(&mut ws, &es, &mut et, chunk, &mut out, None).unwrap();
+            }
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, linear, attention, correlation, match_grid);
+criterion_main!(benches);
