@@ -204,3 +204,78 @@ pub fn run(spec: &Spec, source: &DynamicImage, target: &DynamicImage, opts: &Eng
         peak_rss_mb: peak_rss_mb(),
     })
 }
+
+/// One spec's budget (`runtime/budgets.toml`).
+#[derive(Debug, Clone, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    pub min_ratio: Option<f64>,
+    pub max_ms: Option<f64>,
+    /// Share of the measured FMA peak the engine must reach.
+    pub min_peak_share: Option<f64>,
+}
+
+/// The budgets shipped with the crate.
+pub const BUDGETS: &str = include_str!("../budgets.toml");
+
+/// Every budget a report breaks, one message each (empty: within budget). A spec without a
+/// budget breaks none; a ratio budget needs the reference to have run.
+pub fn check(report: &BenchReport, budgets: &str) -> Result<Vec<String>, String> {
+    let all: std::collections::BTreeMap<String, Budget> = toml::from_str(budgets).map_err(|e| format!("budgets: {}", e.message()))?;
+    let Some(b) = all.get(&report.spec) else { return Ok(vec![]) };
+    let mut out = Vec::new();
+    if let Some(min) = b.min_ratio {
+        match report.ratio() {
+            Some(r) if r < min => out.push(format!("ratio {r:.1}x is under the budget of {min}x")),
+            None => out.push("the ratio budget needs the reference run (drop --no-reference)".to_string()),
+            _ => {}
+        }
+    }
+    if let Some(max) = b.max_ms {
+        if report.generated_ms() > max {
+            out.push(format!("match_grid {:.0} ms is over the budget of {max} ms", report.generated_ms()));
+        }
+    }
+    if let Some(min) = b.min_peak_share {
+        let share = report.gflops() / report.peak_gflops;
+        if share < min {
+            out.push(format!("{:.0}% of peak is under the budget of {:.0}%", 100.0 * share, 100.0 * min));
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(spec: &str, ms: f64, reference: Option<f64>) -> BenchReport {
+        let s = |m: f64| Stat { median_ms: m, min_ms: m, p95_ms: m };
+        BenchReport {
+            spec: spec.into(),
+            size: [640, 480],
+            variant: "f32".into(),
+            threads: 2,
+            isa: "x".into(),
+            queries: 1,
+            gflop: 100.0,
+            stages: vec![("match_grid".into(), s(ms))],
+            reference: reference.map(s),
+            peak_gflops: 200.0,
+            peak_rss_mb: 1.0,
+        }
+    }
+
+    #[test]
+    fn budgets_flag_every_broken_floor() {
+        // 100 GFLOP in 1000 ms = 100 GFLOP/s = 50% of peak.
+        assert!(check(&report("sam", 1000.0, Some(20_000.0)), BUDGETS).unwrap().is_empty());
+        let broken = check(&report("sam", 6000.0, Some(30_000.0)), BUDGETS).unwrap();
+        assert_eq!(broken.len(), 2, "{broken:?}"); // 5x < 10x, 6000 ms > 5000 ms
+        assert_eq!(check(&report("sam", 1000.0, None), BUDGETS).unwrap().len(), 1);
+        let share = "[sam-tiny]\nmin_peak_share = 0.6\n";
+        assert_eq!(check(&report("sam-tiny", 1000.0, None), share).unwrap().len(), 1);
+        assert!(check(&report("other", 1e9, None), BUDGETS).unwrap().is_empty());
+        assert!(check(&report("sam", 1.0, None), "[sam]\nbogus = 1\n").is_err());
+    }
+}

@@ -79,6 +79,12 @@ struct BenchArgs {
     no_reference: bool,
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Exit non-zero when a measurement breaks its budget.
+    #[arg(long)]
+    check: bool,
+    /// Budgets file (default: the crate's runtime/budgets.toml).
+    #[arg(long)]
+    budgets: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -533,6 +539,17 @@ fn bench_cmd(a: BenchArgs) -> Result<(), String> {
     print!("{}", r.table());
     if let Some(j) = &a.json {
         std::fs::write(j, r.to_json()).map_err(|e| format!("{}: {e}", j.display()))?;
+    }
+    if a.check {
+        let text = match &a.budgets {
+            Some(p) => std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?,
+            None => sam_runtime::bench::BUDGETS.to_string(),
+        };
+        let broken = sam_runtime::bench::check(&r, &text)?;
+        if !broken.is_empty() {
+            return Err(format!("over budget: {}", broken.join("; ")));
+        }
+        println!("within budget");
     }
     Ok(())
 }
