@@ -165,7 +165,7 @@ pub struct Conv {
 
 impl Conv {
     #[allow(clippy::too_many_arguments)]
-    fn load(w: &Weights, p: &str, conv: &str, bn: &str, cin: usize, cout: usize, kernel: usize, stride: usize, relu: bool, nr: usize, wino: bool) -> Self {
+    pub fn load(w: &Weights, p: &str, conv: &str, bn: &str, cin: usize, cout: usize, kernel: usize, stride: usize, relu: bool, nr: usize, wino: bool) -> Self {
         let wt = get(w, &format!("{p}.{conv}.weight"));
         let g = get(w, &format!("{p}.{bn}.weight"));
         let b = get(w, &format!("{p}.{bn}.bias"));
