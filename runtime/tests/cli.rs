@@ -42,13 +42,13 @@ fn data_dir() -> std::path::PathBuf {
 
 #[test]
 fn cli_match_writes_json_csv_and_a_figure() {
-    let spec = sam_spec::Spec::from_toml_str(&include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 256")).unwrap();
+    let spec = sam_spec::Spec::from_toml_str(&include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 320", "longer_side = 256")).unwrap();
     let dir = std::env::temp_dir().join(format!("sam-cli-match-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let wpath = dir.join("w.safetensors");
     sam_runtime::weights::init(&spec, 3).save("sam-tiny", &wpath).unwrap();
     let spath = dir.join("spec.toml");
-    std::fs::write(&spath, include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 256")).unwrap();
+    std::fs::write(&spath, include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 320", "longer_side = 256")).unwrap();
     let (a, b) = (data_dir().join("homography/graf/1.png"), data_dir().join("homography/graf/2.png"));
     let run = |extra: &[&str]| {
         let mut c = Command::new(env!("CARGO_BIN_EXE_sam"));
@@ -86,13 +86,13 @@ fn cli_match_writes_json_csv_and_a_figure() {
 
 #[test]
 fn cli_maps_draws_the_diagnostic_figure() {
-    let spec = sam_spec::Spec::from_toml_str(&include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 192")).unwrap();
+    let spec = sam_spec::Spec::from_toml_str(&include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 320", "longer_side = 192")).unwrap();
     let dir = std::env::temp_dir().join(format!("sam-cli-maps-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let wpath = dir.join("w.safetensors");
     sam_runtime::weights::init(&spec, 4).save("sam-tiny", &wpath).unwrap();
     let spath = dir.join("spec.toml");
-    std::fs::write(&spath, include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 480", "longer_side = 192")).unwrap();
+    std::fs::write(&spath, include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 320", "longer_side = 192")).unwrap();
     let (a, b) = (data_dir().join("homography/boat/1.png"), data_dir().join("homography/boat/2.png"));
     let png = dir.join("maps.png");
     let run = |q: &str| {
