@@ -147,9 +147,13 @@ struct MatchArgs {
     /// Write the matches: `.json` or `.csv` (default: JSON on standard output).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Draw the matches into a PNG.
+    /// Draw the matches into a PNG (coloured by score, or by pixel error with --homography).
     #[arg(long)]
     viz: Option<PathBuf>,
+    /// Ground truth for the figure: a 3x3 homography file (source to target, row-major);
+    /// lines are then coloured by pixel error, 0 to 10 px.
+    #[arg(long)]
+    homography: Option<PathBuf>,
     /// Mutual nearest-neighbour check (5 px).
     #[arg(long)]
     mnn: bool,
@@ -354,7 +358,29 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     .map_err(|e| e.to_string())?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
     if let Some(v) = &a.viz {
-        let img = sam_runtime::viz::draw_matches(&src, &tgt, &res, sam_runtime::viz::Colour::Score, 600);
+        use sam_runtime::viz::{draw_matches, Colour};
+        // With the mutual check, the figure shows the kept matches only.
+        let res = sam_runtime::pipeline::Matches { matches: res.matches.iter().filter(|x| x.mutual != Some(false)).copied().collect(), ..res.clone() };
+        let errors: Option<Vec<f32>> = match &a.homography {
+            Some(h) => {
+                let h = sam_runtime::eval::datasets::read_homography(h).map_err(|e| e.to_string())?;
+                Some(
+                    res.matches
+                        .iter()
+                        .map(|x| {
+                            sam_runtime::eval::geometry::apply(&h, [x.source[0] as f64, x.source[1] as f64])
+                                .map_or(f32::NAN, |g| sam_runtime::eval::geometry::dist(g, [x.target[0] as f64, x.target[1] as f64]) as f32)
+                        })
+                        .collect(),
+                )
+            }
+            None => None,
+        };
+        let colour = match &errors {
+            Some(e) => Colour::Error { errors: e, max: 10.0 },
+            None => Colour::Score,
+        };
+        let img = draw_matches(&src, &tgt, &res, colour, 600);
         img.save(v).map_err(|e| format!("{}: {e}", v.display()))?;
     }
     let json = || {
