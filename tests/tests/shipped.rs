@@ -1,0 +1,62 @@
+//! The shipped default model: its bytes match the recorded sha256, it is the model
+//! compiled into the binary, and it loads into both the candle reference and the engine
+//! with the same matches on a real pair.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
+use sam_runtime::pipeline::{default_model, load_image, prepare};
+use sam_runtime::reference::{self, Sam};
+use sam_runtime::weights::Weights;
+use sha2::{Digest, Sha256};
+
+fn models() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
+}
+
+#[test]
+fn shipped_weights_match_their_sha256_and_are_embedded() {
+    let bytes = std::fs::read(models().join("sam-tiny.safetensors")).expect("models/sam-tiny.safetensors is shipped");
+    let recorded = std::fs::read_to_string(models().join("sam-tiny.safetensors.sha256")).unwrap();
+    let recorded = recorded.split_whitespace().next().unwrap();
+    let digest: String = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+    assert_eq!(digest, recorded);
+    assert!(bytes.len() <= 20 << 20, "the shipped model is at most 20 MB");
+    let (spec, embedded) = default_model().expect("the default model is compiled in");
+    assert_eq!(spec.name, "sam-tiny");
+    assert_eq!(embedded, bytes.as_slice());
+}
+
+#[test]
+fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
+    let (spec, bytes) = default_model().expect("the default model is compiled in");
+    let w = Weights::from_bytes(&spec, bytes).unwrap();
+    let img = |f: &str| {
+        let i = load_image(common::data_dir().join(f)).unwrap().crop_imm(150, 100, 480, 360);
+        prepare(&spec, &i, f).unwrap()
+    };
+    let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let q: Vec<[usize; 2]> = (0..s.height).step_by(24).flat_map(|y| (0..s.width).step_by(24).map(move |x| [x, y])).take(spec.latent.queries).collect();
+    let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), &spec).unwrap();
+    let tensor = |p: &sam_runtime::pipeline::Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).unwrap();
+    let (_, _, ro) = sam.forward(&tensor(&s), &tensor(&t), &q).unwrap();
+    let eng = Engine::new(&spec, &w, &EngineOptions::default()).unwrap();
+    let mut ws = eng.workspace();
+    let (mut es, mut et, mut out) = (EncodedImage::default(), EncodedImage::default(), BatchMatches::default());
+    eng.encode(&s, &mut ws, &mut es).unwrap();
+    eng.encode(&t, &mut ws, &mut et).unwrap();
+    eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
+    let maps: Vec<Vec<f32>> = ro.maps.to_vec2().unwrap();
+    let mut same = 0;
+    for i in 0..q.len() {
+        if out.cells[i] == ro.cells[i] {
+            same += 1;
+            continue;
+        }
+        // Only near-ties may differ.
+        let row = &maps[i];
+        assert!(row[ro.cells[i]] - row[out.cells[i]] < common::tolerances::MAP_ABS, "query {i}");
+    }
+    assert!(same * 100 >= q.len() * 98, "{same} of {} coarse matches agree", q.len());
+}
