@@ -8,6 +8,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::path::Path;
 
+use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use sam_spec::{Spec, TensorSpec};
 
@@ -84,23 +85,9 @@ impl Weights {
 
     /// Serialise as safetensors, with the spec name in the metadata.
     pub fn to_bytes(&self, spec_name: &str) -> Result<Vec<u8>, WeightsError> {
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
-            .tensors
-            .iter()
-            .map(|(n, (shape, data))| {
-                (n.clone(), shape.clone(), data.iter().flat_map(|v| v.to_le_bytes()).collect())
-            })
-            .collect();
-        let views = bytes
-            .iter()
-            .map(|(n, shape, data)| {
-                safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), data)
-                    .map(|v| (n.clone(), v))
-                    .map_err(|e| WeightsError::Format(e.to_string()))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
         let meta: HashMap<String, String> = [("spec".to_string(), spec_name.to_string())].into();
-        safetensors::serialize(views, Some(meta)).map_err(|e| WeightsError::Format(e.to_string()))
+        serialize_f32(self.tensors.iter().map(|(n, (s, d))| (n.as_str(), s.as_slice(), d.as_slice())), meta)
+            .map_err(WeightsError::Format)
     }
 
     pub fn save(&self, spec_name: &str, path: impl AsRef<Path>) -> Result<(), WeightsError> {
@@ -113,7 +100,23 @@ impl Weights {
     }
 }
 
-fn to_f32(bytes: &[u8]) -> Vec<f32> {
+/// Named f32 tensors and metadata as safetensors bytes (weights files, checkpoints).
+pub fn serialize_f32<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a [usize], &'a [f32])>,
+    meta: HashMap<String, String>,
+) -> Result<Vec<u8>, String> {
+    let bytes: Vec<(&str, &[usize], Vec<u8>)> =
+        tensors.into_iter().map(|(n, s, d)| (n, s, d.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
+    let views = bytes
+        .iter()
+        .map(|(n, s, d)| TensorView::new(Dtype::F32, s.to_vec(), d).map(|v| (n.to_string(), v)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
+}
+
+/// Little-endian f32 data of a safetensors tensor.
+pub fn to_f32(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 

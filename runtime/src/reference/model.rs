@@ -7,11 +7,9 @@ use sam_spec::{Layout, Spec, TOKEN_STRIDE};
 use super::attention::AttentionBlock;
 use super::cnn::{Cnn, Fpn, Mode};
 
-/// Pixel position (network input pixels) of token cell `(row, col)`: its centre.
-pub fn cell_centre(row: usize, col: usize) -> [f32; 2] {
-    let off = (TOKEN_STRIDE as f32 - 1.0) / 2.0;
-    [(col * TOKEN_STRIDE) as f32 + off, (row * TOKEN_STRIDE) as f32 + off]
-}
+// The pixel conventions (cell centres, window centres) are the engine's: one definition.
+pub use crate::engine::cell_centre;
+use crate::engine::ops::window_centre;
 
 /// SuperGlue-style MLP positional encoding of the token grid.
 #[derive(Debug, Clone)]
@@ -234,12 +232,6 @@ impl Refiner {
         self.fpn.forward(&taps, h, w)
     }
 
-    /// Window centre for a coarse cell: the centre pixel rounded half up, clamped.
-    pub fn window_centre(coarse: [f32; 2], width: usize, height: usize) -> [usize; 2] {
-        let c = |v: f32, n: usize| ((v + 0.5).floor().max(0.0) as usize).min(n - 1);
-        [c(coarse[0], width), c(coarse[1], height)]
-    }
-
     /// Returns the window maps `[Lq, window²]` and the refined pixel of each query.
     pub fn refine(
         &self,
@@ -256,7 +248,7 @@ impl Refiner {
         let mut idx = Vec::with_capacity(queries.len() * ww);
         let mut mask = Vec::with_capacity(queries.len() * ww);
         for &c in coarse {
-            let [cx, cy] = Self::window_centre(c, w, h);
+            let [cx, cy] = window_centre(c, w, h);
             for dy in -r..=r {
                 for dx in -r..=r {
                     let (x, y) = (cx as isize + dx, cy as isize + dy);
@@ -280,7 +272,7 @@ impl Refiner {
             .iter()
             .zip(coarse)
             .map(|(&b, &c)| {
-                let [cx, cy] = Self::window_centre(c, w, h);
+                let [cx, cy] = window_centre(c, w, h);
                 let (dy, dx) = ((b as usize / self.window) as isize - r, (b as usize % self.window) as isize - r);
                 [(cx as isize + dx) as f32, (cy as isize + dy) as f32]
             })

@@ -258,14 +258,7 @@ impl Trainer {
             ("seed".to_string(), self.cfg.seed.to_string()),
         ]
         .into();
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-            tensors.iter().map(|(n, s, d)| (n.clone(), s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
-        let views = bytes
-            .iter()
-            .map(|(n, s, d)| safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d).map(|v| (n.clone(), v)))
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| e.to_string())?;
-        let out = safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())?;
+        let out = weights::serialize_f32(tensors.iter().map(|(n, s, d)| (n.as_str(), s.as_slice(), d.as_slice())), meta)?;
         // Write then rename: a stop mid-write never leaves a torn checkpoint.
         let tmp = path.with_extension("tmp");
         std::fs::write(&tmp, out).map_err(|e| format!("{}: {e}", tmp.display()))?;
@@ -284,8 +277,7 @@ impl Trainer {
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| e.to_string())?;
         let f32s = |name: &str| -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
             let t = st.tensor(name).map_err(|e| format!("{name}: {e}"))?;
-            let d = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            Ok((t.shape().to_vec(), d))
+            Ok((t.shape().to_vec(), weights::to_f32(t.data())))
         };
         let mut w = std::collections::BTreeMap::new();
         for t in spec.schema() {
