@@ -27,7 +27,15 @@ fn main() {
             specs.push(spec);
         }
     }
-    let mut code = sam_codegen::generate(&specs, sam_codegen::DType::F32);
+    // Variants by cargo feature: f32 (default) and f16.
+    let mut dtypes = Vec::new();
+    if std::env::var_os("CARGO_FEATURE_F32").is_some() {
+        dtypes.push(sam_codegen::DType::F32);
+    }
+    if std::env::var_os("CARGO_FEATURE_F16").is_some() {
+        dtypes.push(sam_codegen::DType::F16);
+    }
+    let mut code = sam_codegen::generate(&specs, &dtypes);
     // The default model: trained weights shipped in models/ (issue 6), if present.
     let model = root.join("models/sam-tiny.safetensors");
     println!("cargo:rerun-if-changed={}", model.display());

@@ -13,10 +13,10 @@ pub fn name(sizes: &StaticSizes, dtype: DType, isa: &str) -> String {
 
 pub fn emit(sizes: &StaticSizes, dtype: DType, isa: &str, cfg: &str) -> String {
     // The depth-specialised microkernel only when one K block covers the head.
-    let micro = if sizes.head_dim <= MAX_FIXED_DEPTH {
-        format!("micro::{isa}::kernel_k::<HEAD_DIM>")
+    let (micro, micro_h) = if sizes.head_dim <= MAX_FIXED_DEPTH {
+        (format!("micro::{isa}::kernel_k::<HEAD_DIM>"), format!("micro::{isa}::kernel_hk::<HEAD_DIM>"))
     } else {
-        format!("micro::{isa}::kernel")
+        (format!("micro::{isa}::kernel"), format!("micro::{isa}::kernel_h"))
     };
     render(
         template("attention.rs.tmpl"),
@@ -27,6 +27,7 @@ pub fn emit(sizes: &StaticSizes, dtype: DType, isa: &str, cfg: &str) -> String {
             ("dtype", dtype.as_str().to_string()),
             ("cfg", cfg.to_string()),
             ("micro", micro),
+            ("micro_h", micro_h),
         ],
     )
 }
@@ -44,8 +45,16 @@ mod tests {
     }
 
     #[test]
+    fn golden_attention_f16_avx2() {
+        let sizes = StaticSizes { d_model: 64, heads: 2, head_dim: 32, mlp_hidden: 128, latents: 8, queries: 16 };
+        let got = emit(&sizes, DType::F16, "avx2", "#[cfg(target_arch = \"x86_64\")]\n    ");
+        golden("attention_f16_avx2.rs", &got);
+    }
+
+    #[test]
     fn wide_heads_fall_back_to_the_dynamic_depth() {
         let sizes = StaticSizes { d_model: 1024, heads: 2, head_dim: 512, mlp_hidden: 128, latents: 8, queries: 16 };
-        assert!(emit(&sizes, DType::F32, "scalar", "").contains("micro::scalar::kernel)"));
+        let got = emit(&sizes, DType::F32, "scalar", "");
+        assert!(got.contains("kernel: micro::scalar::kernel,") && got.contains("kernel_h: micro::scalar::kernel_h,"), "{got}");
     }
 }

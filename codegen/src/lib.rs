@@ -20,19 +20,29 @@ use sam_spec::Spec;
 /// Element type of a generated variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DType {
-    F32,
+    F32 = 0,
+    F16 = 1,
 }
 
 impl DType {
     pub fn parse(s: &str) -> Result<DType, String> {
         match s {
             "f32" => Ok(DType::F32),
-            other => Err(format!("unknown dtype `{other}` (this generator emits: f32)")),
+            "f16" => Ok(DType::F16),
+            other => Err(format!("unknown dtype `{other}` (this generator emits: f32, f16)")),
         }
     }
     pub fn as_str(self) -> &'static str {
         match self {
             DType::F32 => "f32",
+            DType::F16 => "f16",
+        }
+    }
+    /// The runtime's storage type.
+    pub fn rust_type(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::F16 => "f16",
         }
     }
 }
@@ -70,9 +80,9 @@ pub fn module_name(spec: &Spec, dtype: DType) -> String {
     format!("{}_{}", spec.name.replace('-', "_"), dtype.as_str())
 }
 
-/// The whole generated file for these specs.
-pub fn generate(specs: &[Spec], dtype: DType) -> String {
-    registry::emit(specs, dtype)
+/// The whole generated file for these specs and variants.
+pub fn generate(specs: &[Spec], dtypes: &[DType]) -> String {
+    registry::emit(specs, dtypes)
 }
 
 /// Compare generated text with a reviewed golden file in `codegen/tests/golden/`;

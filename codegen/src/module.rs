@@ -38,8 +38,9 @@ pub fn emit(spec: &Spec, dtype: DType) -> String {
             _ => "Avx512",
         };
         let arm_cfg = if cfg.is_empty() { String::new() } else { "#[cfg(target_arch = \"x86_64\")]\n            ".to_string() };
+        let e = dtype.rust_type();
         arms.push_str(&format!(
-            "            {arm_cfg}Isa::{variant} => SpecKernels {{\n                attention_name: \"{name}\",\n                attention: {name},\n            }},\n",
+            "            {arm_cfg}Isa::{variant} => SpecKernels {{\n                attention_name: \"{name}\",\n                attn_in: {name}::<f32, {e}, f32>,\n                attn_self: {name}::<f32, f32, f32>,\n                attn_out: {name}::<{e}, f32, {e}>,\n            }},\n",
             name = attention::name(&sizes, dtype, isa)
         ));
     }
@@ -48,6 +49,7 @@ pub fn emit(spec: &Spec, dtype: DType) -> String {
         &[
             ("name", spec.name.clone()),
             ("dtype", dtype.as_str().to_string()),
+            ("elem", dtype.rust_type().to_string()),
             ("module", module_name(spec, dtype)),
             ("d_model", sizes.d_model.to_string()),
             ("half", (sizes.d_model / 2).to_string()),
@@ -72,5 +74,11 @@ mod tests {
     fn golden_module_for_a_small_spec() {
         let spec = Spec::from_toml_str(include_str!("../tests/golden/small.toml")).unwrap();
         golden("small_f32.rs", &emit(&spec, DType::F32));
+    }
+
+    #[test]
+    fn golden_module_f16() {
+        let spec = Spec::from_toml_str(include_str!("../tests/golden/small.toml")).unwrap();
+        golden("small_f16.rs", &emit(&spec, DType::F16));
     }
 }

@@ -5,21 +5,28 @@ use sam_spec::{Spec, StaticSizes};
 
 use crate::{module, module_name, render, template, DType};
 
-pub fn emit(specs: &[Spec], dtype: DType) -> String {
+/// The generated file: a module per spec and variant, and one registry per variant
+/// (empty for a variant not generated).
+pub fn emit(specs: &[Spec], dtypes: &[DType]) -> String {
     let mut modules = String::new();
-    let mut entries = String::new();
-    for spec in specs {
-        modules.push('\n');
-        modules.push_str(&module::emit(spec, dtype));
-        let s = StaticSizes::of(spec);
-        entries.push_str(&format!(
-            "    crate::engine::Compiled {{\n        name: {m}::NAME,\n        dtype: \"{dt}\",\n        sizes: sam_spec::StaticSizes {{ d_model: {}, heads: {}, head_dim: {}, mlp_hidden: {}, latents: {}, queries: {} }},\n        kernels: {m}::kernels,\n    }},\n",
-            s.d_model, s.heads, s.head_dim, s.mlp_hidden, s.latents, s.queries,
-            m = module_name(spec, dtype),
-            dt = dtype.as_str(),
-        ));
+    let mut entries = [String::new(), String::new()];
+    for &dtype in dtypes {
+        for spec in specs {
+            modules.push('\n');
+            modules.push_str(&module::emit(spec, dtype));
+            let s = StaticSizes::of(spec);
+            entries[dtype as usize].push_str(&format!(
+                "    crate::engine::Compiled {{\n        name: {m}::NAME,\n        sizes: sam_spec::StaticSizes {{ d_model: {}, heads: {}, head_dim: {}, mlp_hidden: {}, latents: {}, queries: {} }},\n        kernels: {m}::kernels,\n    }},\n",
+                s.d_model, s.heads, s.head_dim, s.mlp_hidden, s.latents, s.queries,
+                m = module_name(spec, dtype),
+            ));
+        }
     }
-    render(template("registry.rs.tmpl"), &[("modules", modules), ("entries", entries.trim_end().to_string())])
+    let [f32s, f16s] = entries;
+    render(
+        template("registry.rs.tmpl"),
+        &[("modules", modules), ("entries_f32", f32s.trim_end().to_string()), ("entries_f16", f16s.trim_end().to_string())],
+    )
 }
 
 #[cfg(test)]
@@ -30,6 +37,6 @@ mod tests {
     #[test]
     fn golden_registry_for_a_small_spec() {
         let spec = Spec::from_toml_str(include_str!("../tests/golden/small.toml")).unwrap();
-        golden("registry_small_f32.rs", &emit(&[spec], DType::F32));
+        golden("registry_small.rs", &emit(&[spec], &[DType::F32, DType::F16]));
     }
 }

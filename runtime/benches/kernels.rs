@@ -1,6 +1,7 @@
 //! Criterion benches: every engine kernel at the real shapes of both shipped specs (the
 //! table names the layer each shape comes from), next to the candle op the reference graph
-//! runs; and `match_grid` end to end. Save a baseline and compare against it:
+//! runs; and `match_grid` end to end for both specs and both variants (f16 with
+//! `--features f16`). Save a baseline and compare against it:
 //!
 //! ```text
 //! cargo bench -p sam-runtime --bench kernels -- --save-baseline main
@@ -12,7 +13,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use sam_runtime::engine::ops::{self, AttnScratch};
 use sam_runtime::engine::threads::{PerThread, Threads};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::kernels::{pack_b_transposed, packed_len, Isa, Panels};
+use sam_runtime::kernels::{pack_b_transposed, packed_len, Elem, Isa, Panels};
 use sam_runtime::weights::SplitMix;
 
 fn rand(n: usize, seed: u64) -> Vec<f32> {
@@ -43,10 +44,11 @@ fn linear(c: &mut Criterion) {
     g.sample_size(20);
     for &(name, m, k, n) in &LINEAR {
         let (x, w) = (rand(m * k, 1), rand(n * k, 2));
-        let lin = sam_runtime::engine::pack::Linear::new(&w, vec![0.0; n], n, k, kern.gemm.nr);
+        let lin = sam_runtime::engine::pack::Linear::<f32>::new(&w, vec![0.0; n], n, k, kern.gemm.nr);
         let mut y = vec![0.0; m * n];
+        let stage = PerThread::new(th.count(), Vec::new);
         g.throughput(Throughput::Elements((2 * m * n * k) as u64));
-        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::linear(&kern, &th, &lin, &x, k, m, &mut y, n)));
+        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::linear(&kern, &th, &lin, &x, k, m, &mut y, n, &stage)));
         let (xt, wt) = (Tensor::from_slice(&x, (m, k), &Device::Cpu).unwrap(), Tensor::from_slice(&w, (n, k), &Device::Cpu).unwrap());
         g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| xt.matmul(&wt.t().unwrap()).unwrap()));
     }
@@ -66,7 +68,7 @@ fn attention(c: &mut Criterion) {
         let sc = PerThread::new(th.count(), || AttnScratch::new(d / heads));
         let mut out = vec![0.0; nq * d];
         g.throughput(Throughput::Elements((4 * nq * nk * d) as u64));
-        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::attention(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
+        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
         if nq * nk <= 1152 * 1152 {
             // candle's naive attention materialises the scores; only the small shape here.
             let dh = d / heads;
@@ -105,11 +107,9 @@ fn correlation(c: &mut Criterion) {
     g.finish();
 }
 
-fn match_grid(c: &mut Criterion) {
-    let mut g = c.benchmark_group("match_grid");
-    g.sample_size(10);
-    let spec = sam_spec::Spec::shipped("sam-tiny").unwrap();
-    let eng = Engine::new(&spec, &sam_runtime::weights::init(&spec, 1), &EngineOptions::default()).unwrap();
+fn match_grid_of<E: Elem>(g: &mut criterion::BenchmarkGroup<criterion::measurement::WallTime>, name: &str) {
+    let spec = sam_spec::Spec::shipped(name).unwrap();
+    let eng = Engine::<E>::new(&spec, &sam_runtime::weights::init(&spec, 1), &EngineOptions::default()).unwrap();
     let data = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/homography/graf");
     let load = |f: &str| {
         let img = sam_runtime::pipeline::load_image(data.join(f)).unwrap().resize_exact(640, 480, image::imageops::FilterType::Triangle);
@@ -119,7 +119,7 @@ fn match_grid(c: &mut Criterion) {
     let q: Vec<[usize; 2]> = (0..ps.height).step_by(8).flat_map(|y| (0..ps.width).step_by(8).map(move |x| [x, y])).collect();
     let mut ws = eng.workspace();
     let (mut es, mut et, mut out) = (EncodedImage::default(), EncodedImage::default(), BatchMatches::default());
-    g.bench_function("sam-tiny 640x480 stride 8", |b| {
+    g.bench_function(format!("{name} 640x480 stride 8 {}", E::DTYPE), |b| {
         b.iter(|| {
             eng.encode(&ps, &mut ws, &mut es).unwrap();
             eng.encode(&pt, &mut ws, &mut et).unwrap();
@@ -128,6 +128,17 @@ fn match_grid(c: &mut Criterion) {
             }
         })
     });
+}
+
+fn match_grid(c: &mut Criterion) {
+    let mut g = c.benchmark_group("match_grid");
+    g.sample_size(10);
+    for name in ["sam-tiny", "sam"] {
+        match_grid_of::<f32>(&mut g, name);
+        if cfg!(feature = "f16") {
+            match_grid_of::<sam_runtime::kernels::f16>(&mut g, name);
+        }
+    }
     g.finish();
 }
 

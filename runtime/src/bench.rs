@@ -10,6 +10,7 @@ use sam_spec::Spec;
 
 use crate::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
 use crate::kernels::peak::fma_peak_gflops;
+use crate::kernels::Elem;
 use crate::pipeline::{prepare, Prepared};
 use crate::reference::{self, Sam};
 use crate::weights;
@@ -43,6 +44,10 @@ pub struct BenchReport {
     pub reference: Option<Stat>,
     pub peak_gflops: f64,
     pub peak_rss_mb: f64,
+    /// The engine's packed weights and its activations (workspace and both encoded
+    /// images) after the run, MB: what the variant's storage type changes.
+    pub weights_mb: f64,
+    pub activations_mb: f64,
 }
 
 impl BenchReport {
@@ -80,7 +85,7 @@ impl BenchReport {
         if let Some(r) = self.ratio() {
             s.push_str(&format!("; reference / engine = {r:.1}x"));
         }
-        s.push('\n');
+        s.push_str(&format!("\nengine memory: weights {:.1} MB, activations {:.1} MB\n", self.weights_mb, self.activations_mb));
         s
     }
 
@@ -92,7 +97,7 @@ impl BenchReport {
             .collect();
         let opt = |v: Option<f64>| v.map_or("null".to_string(), |x| format!("{x:.3}"));
         format!(
-            "{{\"spec\": \"{}\", \"size\": [{}, {}], \"variant\": \"{}\", \"threads\": {}, \"isa\": \"{}\", \"queries\": {}, \"generated_ms\": {:.3}, \"reference_ms\": {}, \"ratio\": {}, \"gflops\": {:.3}, \"peak_gflops\": {:.3}, \"peak_rss_mb\": {:.1}, \"stages\": {{{}}}}}\n",
+            "{{\"spec\": \"{}\", \"size\": [{}, {}], \"variant\": \"{}\", \"threads\": {}, \"isa\": \"{}\", \"queries\": {}, \"generated_ms\": {:.3}, \"reference_ms\": {}, \"ratio\": {}, \"gflops\": {:.3}, \"peak_gflops\": {:.3}, \"peak_rss_mb\": {:.1}, \"weights_mb\": {:.3}, \"activations_mb\": {:.3}, \"stages\": {{{}}}}}\n",
             self.spec,
             self.size[0],
             self.size[1],
@@ -106,6 +111,8 @@ impl BenchReport {
             self.gflops(),
             self.peak_gflops,
             self.peak_rss_mb,
+            self.weights_mb,
+            self.activations_mb,
             stages.join(", ")
         )
     }
@@ -132,9 +139,9 @@ fn grid(p: &Prepared) -> Vec<[usize; 2]> {
 
 /// Bench `spec` on `source`/`target` (already at the size to test: the spec's resize rule
 /// applies). `reps` timed repetitions after one warm-up, engine and reference alternating.
-pub fn run(spec: &Spec, source: &DynamicImage, target: &DynamicImage, opts: &EngineOptions, reps: usize, with_reference: bool) -> Result<BenchReport, String> {
+pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, opts: &EngineOptions, reps: usize, with_reference: bool) -> Result<BenchReport, String> {
     let w = weights::init(spec, 1);
-    let eng = Engine::new(spec, &w, opts).map_err(|e| e.to_string())?;
+    let eng = Engine::<E>::new(spec, &w, opts).map_err(|e| e.to_string())?;
     let ps = prepare(spec, source, "source").map_err(|e| e.to_string())?;
     let pt = prepare(spec, target, "target").map_err(|e| e.to_string())?;
     let q = grid(&ps);
@@ -190,10 +197,12 @@ pub fn run(spec: &Spec, source: &DynamicImage, target: &DynamicImage, opts: &Eng
     let size = sam_spec::InputSize { width: ps.width, height: ps.height };
     let gflop = spec.flops(size, q.len()).total() as f64 * 1e-9;
     let names = ["cnns", "target", "batches", "match_grid"];
+    let mb = |b: usize| b as f64 / 1e6;
+    let (weights_mb, activations_mb) = (mb(eng.weight_bytes()), mb(ws.bytes() + es.bytes() + et.bytes()));
     Ok(BenchReport {
         spec: spec.name.clone(),
         size: [ps.width, ps.height],
-        variant: "f32".into(),
+        variant: E::DTYPE.into(),
         threads: eng.threads(),
         isa: eng.attention_kernel().to_string(),
         queries: q.len(),
@@ -202,6 +211,8 @@ pub fn run(spec: &Spec, source: &DynamicImage, target: &DynamicImage, opts: &Eng
         reference: (!refs.is_empty()).then(|| stat(refs)),
         peak_gflops: fma_peak_gflops(eng.isa(), eng.threads(), 300),
         peak_rss_mb: peak_rss_mb(),
+        weights_mb,
+        activations_mb,
     })
 }
 
@@ -263,6 +274,8 @@ mod tests {
             reference: reference.map(s),
             peak_gflops: 200.0,
             peak_rss_mb: 1.0,
+            weights_mb: 1.0,
+            activations_mb: 1.0,
         }
     }
 

@@ -34,3 +34,13 @@ pub mod viz;
 pub mod weights;
 
 pub use sam_spec as spec;
+
+/// The engine variants this build was compiled with (cargo features `f32`, `f16`): their
+/// specialised kernels are generated; f32 always runs (generic kernels at worst).
+pub fn variants() -> Vec<&'static str> {
+    let mut v = vec!["f32"];
+    if cfg!(feature = "f16") {
+        v.push("f16");
+    }
+    v
+}

@@ -33,6 +33,11 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn no_allocation_after_the_first_call() {
+    steady_state::<f32>();
+    steady_state::<sam_runtime::kernels::f16>();
+}
+
+fn steady_state<E: sam_runtime::kernels::Elem>() {
     let spec = common::tiny_spec(192);
     let w = weights::init(&spec, 2);
     let load = |rel: &str| {
@@ -42,11 +47,11 @@ fn no_allocation_after_the_first_call() {
     let (s, t) = (load("homography/boat/1.png"), load("homography/boat/2.png"));
     let q: Vec<[usize; 2]> = (0..100).map(|i| [(i * 13) % s.width, (i * 7) % s.height]).collect();
     for threads in [1, 2] {
-        let eng = Engine::new(&spec, &w, &EngineOptions { threads, ..Default::default() }).unwrap();
+        let eng = Engine::<E>::new(&spec, &w, &EngineOptions { threads, ..Default::default() }).unwrap();
         let mut ws = eng.workspace();
         let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
         let mut out = BatchMatches::default();
-        let mut run = |es: &mut EncodedImage, et: &mut EncodedImage, out: &mut BatchMatches| {
+        let mut run = |es: &mut EncodedImage<E>, et: &mut EncodedImage<E>, out: &mut BatchMatches| {
             eng.encode(&s, &mut ws, es).unwrap();
             eng.encode(&t, &mut ws, et).unwrap();
             eng.match_batch(&mut ws, es, et, &q, out, None).unwrap();
@@ -57,7 +62,7 @@ fn no_allocation_after_the_first_call() {
         let before = ALLOCS.load(Ordering::SeqCst);
         run(&mut es, &mut et, &mut out);
         let during = ALLOCS.load(Ordering::SeqCst) - before;
-        assert_eq!(during, 0, "{threads} threads: {during} allocations in steady state");
+        assert_eq!(during, 0, "{} {threads} threads: {during} allocations in steady state", E::DTYPE);
         assert_eq!(out, first, "same inputs, same matches");
     }
 }

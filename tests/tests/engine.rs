@@ -32,7 +32,7 @@ struct Run {
 
 #[allow(clippy::too_many_arguments)]
 fn run_engine(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, direct_conv: bool, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run {
-    let eng = Engine::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv }).unwrap();
+    let eng = Engine::<f32>::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv }).unwrap();
     let mut ws = eng.workspace();
     let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
     eng.encode(s, &mut ws, &mut es).unwrap();
@@ -117,7 +117,7 @@ fn ablation_variants_match_the_reference() {
 fn bad_queries_and_inputs_are_typed_errors() {
     let spec = common::tiny_spec(128);
     let w = weights::init(&spec, 1);
-    let eng = Engine::new(&spec, &w, &EngineOptions::default()).unwrap();
+    let eng = Engine::<f32>::new(&spec, &w, &EngineOptions::default()).unwrap();
     let mut ws = eng.workspace();
     let p = prepared(&spec, "homography/graf/1.png", (0, 0, 256, 192));
     let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
@@ -136,16 +136,16 @@ fn bad_queries_and_inputs_are_typed_errors() {
 fn shipped_specs_run_their_generated_kernels() {
     for name in ["sam", "sam-tiny"] {
         let spec = Spec::shipped(name).unwrap();
-        let eng = Engine::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, direct_conv: false }).unwrap();
+        let eng = Engine::<f32>::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, direct_conv: false }).unwrap();
         assert_eq!(eng.compiled(), Some(name));
         assert_eq!(eng.attention_kernel(), "attn_online_f32_d32__scalar");
-        let best = Engine::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();
+        let best = Engine::<f32>::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();
         assert!(best.attention_kernel().ends_with(Isa::detect().suffix()), "{}", best.attention_kernel());
     }
     // Other static sizes: the generic kernels.
     let text = include_str!("../../model-spec/specs/sam-tiny.toml").replace("heads = 4", "heads = 2");
     let spec = Spec::from_toml_str(&text).unwrap();
-    let eng = Engine::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();
+    let eng = Engine::<f32>::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();
     assert_eq!((eng.compiled(), eng.attention_kernel()), (None, "attn_online_f32_dyn"));
 }
 
@@ -167,9 +167,12 @@ fn generated_attention_is_bit_identical_to_the_generic_kernel() {
             ops::pack_heads(&kern, &th, &kk, &v, nk, d, heads, &mut kp, &mut vp);
             let sc = PerThread::new(2, || AttnScratch::new(gen::HEAD_DIM));
             let (mut a, mut b) = (vec![0.0; nq * d], vec![0.0; nq * d]);
-            ops::attention(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut a, &sc);
-            (gen::kernels(isa).attention)(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut b, &sc);
-            assert_eq!(a, b, "{isa:?} {nq}x{nk}");
+            ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut a, &sc);
+            let g = gen::kernels(isa);
+            for (which, f) in [("in", g.attn_in), ("self", g.attn_self), ("out", g.attn_out)] {
+                f(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut b, &sc);
+                assert_eq!(a, b, "{isa:?} {which} {nq}x{nk}");
+            }
         }
     }
 }
@@ -198,10 +201,11 @@ fn engine_structured_kernels_keep_positional_halves_bit_identical() {
         let th = Threads::new(2).unwrap();
         let mask = &spec.structure.value;
         for (name, out, inp) in [("latent.self.0.v", [half, half], [half, half]), ("latent.self.0.mlp.up", [f / 2, f / 2], [half, half])] {
-            let s = SLinear::load(&w, name, mask, out, inp, kern.gemm.nr);
+            let s = SLinear::<f32>::load(&w, name, mask, out, inp, kern.gemm.nr);
             let (mut a, mut b) = (vec![0.0; n * s.out], vec![0.0; n * s.out]);
-            ops::slinear(&kern, &th, &s, &x, n, &mut a);
-            ops::slinear(&kern, &th, &s, &x2, n, &mut b);
+            let stage = PerThread::new(2, Vec::new);
+            ops::slinear(&kern, &th, &s, &x, n, &mut a, &stage);
+            ops::slinear(&kern, &th, &s, &x2, n, &mut b, &stage);
             assert_eq!(pos(&a, s.out), pos(&b, s.out), "{isa:?} {name}");
             assert_ne!(a, b, "{isa:?} {name}: the visual halves should differ");
         }
@@ -213,8 +217,8 @@ fn engine_structured_kernels_keep_positional_halves_bit_identical() {
         ops::pack_heads(&kern, &th, &x, &x2, n, d, heads, &mut kp, &mut vp2);
         let sc = PerThread::new(2, || AttnScratch::new(d / heads));
         let (mut a, mut b) = (vec![0.0; n * d], vec![0.0; n * d]);
-        ops::attention(&kern, &th, &x, n, d, heads, &kp, &vp, n, &mut a, &sc);
-        ops::attention(&kern, &th, &x, n, d, heads, &kp, &vp2, n, &mut b, &sc);
+        ops::attention::<f32, f32, f32>(&kern, &th, &x, n, d, heads, &kp, &vp, n, &mut a, &sc);
+        ops::attention::<f32, f32, f32>(&kern, &th, &x, n, d, heads, &kp, &vp2, n, &mut b, &sc);
         assert_eq!(pos(&a, d), pos(&b, d), "{isa:?} attention");
         assert_ne!(a, b);
         // Split norm.

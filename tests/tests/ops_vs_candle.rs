@@ -54,7 +54,7 @@ proptest! {
             let mut out = vec![0.0; nq * d];
             // The engine takes queries pre-scaled (the 1/sqrt(dh) lives in the packed query
             // weights); the reference above uses the same unscaled q, so they compare directly.
-            ops::attention(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc);
+            ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc);
             let e = max_diff(&out, &want);
             prop_assert!(e < 1e-4, "{:?} {}x{} heads {}: {}", isa, nq, nk, heads, e);
         }
@@ -123,7 +123,7 @@ proptest! {
             for wino in [false, true] {
                 let kern = isa.kernels().unwrap();
                 let th = Threads::new(2).unwrap();
-                let conv = sam_runtime::engine::pack::Conv::load(&weights, "p", "conv", "bn", cin, cout, k, stride, relu, kern.gemm.nr, wino);
+                let conv = sam_runtime::engine::pack::Conv::<f32>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, relu, kern.gemm.nr, wino);
                 let sc = PerThread::new(2, || vec![0.0; ops::conv_scratch(&conv)]);
                 let mut out = vec![0.0; want.len()];
                 ops::conv(&kern, &th, &conv, &xn, h, w, &mut out, Some(&rn), relu, &sc);

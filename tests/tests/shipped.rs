@@ -41,7 +41,7 @@ fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
     let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), &spec).unwrap();
     let tensor = |p: &sam_runtime::pipeline::Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).unwrap();
     let (_, _, ro) = sam.forward(&tensor(&s), &tensor(&t), &q).unwrap();
-    let eng = Engine::new(&spec, &w, &EngineOptions::default()).unwrap();
+    let eng = Engine::<f32>::new(&spec, &w, &EngineOptions::default()).unwrap();
     let mut ws = eng.workspace();
     let (mut es, mut et, mut out) = (EncodedImage::default(), EncodedImage::default(), BatchMatches::default());
     eng.encode(&s, &mut ws, &mut es).unwrap();

@@ -1,4 +1,4 @@
-//! Dump the generated source of a spec: `sam-codegen --spec FILE --dtype f32 --out DIR`.
+//! Dump the generated source of a spec: `sam-codegen --spec FILE --dtype f32|f16 --out DIR`.
 
 use std::process::ExitCode;
 
@@ -11,7 +11,7 @@ fn run() -> Result<String, String> {
             "--spec" => spec = Some(val()?),
             "--dtype" => dtype = val()?,
             "--out" => out = Some(val()?),
-            _ => return Err(format!("unknown argument `{a}` (usage: sam-codegen --spec FILE [--dtype f32] --out DIR)")),
+            _ => return Err(format!("unknown argument `{a}` (usage: sam-codegen --spec FILE [--dtype f32|f16] --out DIR)")),
         }
     }
     let spec_path = spec.ok_or("--spec FILE is required")?;
@@ -20,7 +20,7 @@ fn run() -> Result<String, String> {
     let dtype = sam_codegen::DType::parse(&dtype)?;
     std::fs::create_dir_all(&out).map_err(|e| format!("{out}: {e}"))?;
     let path = std::path::Path::new(&out).join(format!("{}.rs", sam_codegen::module_name(&spec, dtype)));
-    std::fs::write(&path, sam_codegen::generate(&[spec], dtype)).map_err(|e| format!("{}: {e}", path.display()))?;
+    std::fs::write(&path, sam_codegen::generate(&[spec], &[dtype])).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(path.display().to_string())
 }
 

@@ -1,20 +1,22 @@
 
-    /// Online-softmax attention, 2 heads of 32; the score tile's depth is
-    /// fixed to 32 at compile time (avx512 microkernel).
+    /// Online-softmax attention, 2 heads of 32, f32 storage; the
+    /// score tile's depth is fixed to 32 at compile time (avx512 microkernels).
+    /// Queries, key/value panels and output are each f32 or f32 (`SpecKernels`).
     #[cfg(target_arch = "x86_64")]
-    pub fn attn_online_f32_d32__avx512(
+    pub fn attn_online_f32_d32__avx512<Q: Elem, P: Elem, O: Elem>(
         k: &Kernels,
         th: &Threads,
-        q: &[f32],
+        q: &[Q],
         nq: usize,
         d: usize,
         heads: usize,
-        kp: &[f32],
-        vp: &[f32],
+        kp: &[P],
+        vp: &[P],
         nk: usize,
-        out: &mut [f32],
+        out: &mut [O],
         sc: &PerThread<AttnScratch>,
     ) {
         debug_assert_eq!((d, heads), (D_MODEL, HEADS));
-        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, micro::avx512::kernel_k::<HEAD_DIM>)
+        let qk = Gemm { kernel: micro::avx512::kernel_k::<HEAD_DIM>, kernel_h: micro::avx512::kernel_hk::<HEAD_DIM>, ..k.gemm };
+        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
     }

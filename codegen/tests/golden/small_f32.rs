@@ -14,7 +14,8 @@ pub mod small_f32 {
     use crate::engine::ops::{self, AttnScratch, Const};
     use crate::engine::threads::{PerThread, Threads};
     use crate::engine::SpecKernels;
-    use crate::kernels::{micro, Isa, Kernels};
+    #[allow(unused_imports)]
+    use crate::kernels::{f16, micro, Elem, Gemm, Isa, Kernels};
 
     pub const NAME: &str = "small";
     pub const D_MODEL: usize = 64;
@@ -24,81 +25,93 @@ pub mod small_f32 {
     pub const LATENTS: usize = 8;
     pub const QUERIES: usize = 16;
 
-    /// Online-softmax attention, 2 heads of 32; the score tile's depth is
-    /// fixed to 32 at compile time (scalar microkernel).
-    pub fn attn_online_f32_d32__scalar(
+    /// Online-softmax attention, 2 heads of 32, f32 storage; the
+    /// score tile's depth is fixed to 32 at compile time (scalar microkernels).
+    /// Queries, key/value panels and output are each f32 or f32 (`SpecKernels`).
+    pub fn attn_online_f32_d32__scalar<Q: Elem, P: Elem, O: Elem>(
         k: &Kernels,
         th: &Threads,
-        q: &[f32],
+        q: &[Q],
         nq: usize,
         d: usize,
         heads: usize,
-        kp: &[f32],
-        vp: &[f32],
+        kp: &[P],
+        vp: &[P],
         nk: usize,
-        out: &mut [f32],
+        out: &mut [O],
         sc: &PerThread<AttnScratch>,
     ) {
         debug_assert_eq!((d, heads), (D_MODEL, HEADS));
-        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, micro::scalar::kernel_k::<HEAD_DIM>)
+        let qk = Gemm { kernel: micro::scalar::kernel_k::<HEAD_DIM>, kernel_h: micro::scalar::kernel_hk::<HEAD_DIM>, ..k.gemm };
+        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
     }
 
-    /// Online-softmax attention, 2 heads of 32; the score tile's depth is
-    /// fixed to 32 at compile time (avx2 microkernel).
+    /// Online-softmax attention, 2 heads of 32, f32 storage; the
+    /// score tile's depth is fixed to 32 at compile time (avx2 microkernels).
+    /// Queries, key/value panels and output are each f32 or f32 (`SpecKernels`).
     #[cfg(target_arch = "x86_64")]
-    pub fn attn_online_f32_d32__avx2(
+    pub fn attn_online_f32_d32__avx2<Q: Elem, P: Elem, O: Elem>(
         k: &Kernels,
         th: &Threads,
-        q: &[f32],
+        q: &[Q],
         nq: usize,
         d: usize,
         heads: usize,
-        kp: &[f32],
-        vp: &[f32],
+        kp: &[P],
+        vp: &[P],
         nk: usize,
-        out: &mut [f32],
+        out: &mut [O],
         sc: &PerThread<AttnScratch>,
     ) {
         debug_assert_eq!((d, heads), (D_MODEL, HEADS));
-        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, micro::avx2::kernel_k::<HEAD_DIM>)
+        let qk = Gemm { kernel: micro::avx2::kernel_k::<HEAD_DIM>, kernel_h: micro::avx2::kernel_hk::<HEAD_DIM>, ..k.gemm };
+        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
     }
 
-    /// Online-softmax attention, 2 heads of 32; the score tile's depth is
-    /// fixed to 32 at compile time (avx512 microkernel).
+    /// Online-softmax attention, 2 heads of 32, f32 storage; the
+    /// score tile's depth is fixed to 32 at compile time (avx512 microkernels).
+    /// Queries, key/value panels and output are each f32 or f32 (`SpecKernels`).
     #[cfg(target_arch = "x86_64")]
-    pub fn attn_online_f32_d32__avx512(
+    pub fn attn_online_f32_d32__avx512<Q: Elem, P: Elem, O: Elem>(
         k: &Kernels,
         th: &Threads,
-        q: &[f32],
+        q: &[Q],
         nq: usize,
         d: usize,
         heads: usize,
-        kp: &[f32],
-        vp: &[f32],
+        kp: &[P],
+        vp: &[P],
         nk: usize,
-        out: &mut [f32],
+        out: &mut [O],
         sc: &PerThread<AttnScratch>,
     ) {
         debug_assert_eq!((d, heads), (D_MODEL, HEADS));
-        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, micro::avx512::kernel_k::<HEAD_DIM>)
+        let qk = Gemm { kernel: micro::avx512::kernel_k::<HEAD_DIM>, kernel_h: micro::avx512::kernel_hk::<HEAD_DIM>, ..k.gemm };
+        ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
     }
 
     /// The kernel table of one ISA.
-    pub fn kernels(isa: Isa) -> SpecKernels {
+    pub fn kernels(isa: Isa) -> SpecKernels<f32> {
         match isa {
             Isa::Scalar => SpecKernels {
                 attention_name: "attn_online_f32_d32__scalar",
-                attention: attn_online_f32_d32__scalar,
+                attn_in: attn_online_f32_d32__scalar::<f32, f32, f32>,
+                attn_self: attn_online_f32_d32__scalar::<f32, f32, f32>,
+                attn_out: attn_online_f32_d32__scalar::<f32, f32, f32>,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => SpecKernels {
                 attention_name: "attn_online_f32_d32__avx2",
-                attention: attn_online_f32_d32__avx2,
+                attn_in: attn_online_f32_d32__avx2::<f32, f32, f32>,
+                attn_self: attn_online_f32_d32__avx2::<f32, f32, f32>,
+                attn_out: attn_online_f32_d32__avx2::<f32, f32, f32>,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => SpecKernels {
                 attention_name: "attn_online_f32_d32__avx512",
-                attention: attn_online_f32_d32__avx512,
+                attn_in: attn_online_f32_d32__avx512::<f32, f32, f32>,
+                attn_self: attn_online_f32_d32__avx512::<f32, f32, f32>,
+                attn_out: attn_online_f32_d32__avx512::<f32, f32, f32>,
             },
             #[allow(unreachable_patterns)]
             _ => SpecKernels::generic(),

@@ -66,7 +66,7 @@ struct BenchArgs {
     /// The image pair's size before the spec's resize rule.
     #[arg(long, default_value = "640x480")]
     size: String,
-    /// f32 (this build's only variant).
+    /// f32, or f16 (half storage of weights and activations; built with `--features f16`).
     #[arg(long, default_value = "f32")]
     variant: String,
     #[arg(long)]
@@ -549,8 +549,8 @@ fn maps_cmd(a: MapsArgs) -> Result<(), String> {
 }
 
 fn bench_cmd(a: BenchArgs) -> Result<(), String> {
-    if a.variant != "f32" {
-        return Err(format!("variant `{}` is not built: this build has f32 only", a.variant));
+    if !sam_runtime::variants().contains(&a.variant.as_str()) {
+        return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
     }
     let spec = load_spec(&a.spec)?;
     let (w, h) = a.size.split_once('x').ok_or("--size is WxH")?;
@@ -561,7 +561,11 @@ fn bench_cmd(a: BenchArgs) -> Result<(), String> {
         Ok(img.resize_exact(w, h, image::imageops::FilterType::Triangle))
     };
     let opts = sam_runtime::engine::EngineOptions { threads: a.threads, ..Default::default() };
-    let r = sam_runtime::bench::run(&spec, &load("1.png")?, &load("2.png")?, &opts, a.reps, !a.no_reference)?;
+    let (src, tgt) = (load("1.png")?, load("2.png")?);
+    let r = match a.variant.as_str() {
+        "f16" => sam_runtime::bench::run::<sam_runtime::kernels::f16>(&spec, &src, &tgt, &opts, a.reps, !a.no_reference)?,
+        _ => sam_runtime::bench::run::<f32>(&spec, &src, &tgt, &opts, a.reps, !a.no_reference)?,
+    };
     print!("{}", r.table());
     if let Some(j) = &a.json {
         std::fs::write(j, r.to_json()).map_err(|e| format!("{}: {e}", j.display()))?;

@@ -15,10 +15,10 @@ pub mod winograd;
 
 use sam_spec::{Layout, Spec, TOKEN_STRIDE};
 
-use crate::kernels::{pack_b_transposed, packed_len, Isa, Kernels, Panels};
+use crate::kernels::{pack_b_transposed, packed_len, Elem, Isa, Kernels, Panels};
 use crate::pipeline::Prepared;
 use crate::weights::{Weights, WeightsError};
-use ops::{AttnScratch, ROWS};
+use ops::{AttnScratch, Stage, ROWS};
 use pack::{Attention, Cnn, Layer, Model};
 use threads::{PerThread, SyncPtr, Threads};
 
@@ -39,28 +39,37 @@ pub enum EngineError {
 }
 
 /// The kernels specialised to a spec's static sizes (generated, see `sam-codegen`), or
-/// the generic ones for a spec that was not compiled in.
+/// the generic ones for a spec that was not compiled in. One attention kernel, at the
+/// three element-type combinations the engine calls it with: the input cross-attention
+/// (f32 queries, stored target keys and values), self-attention (all f32) and the output
+/// cross-attention (stored target queries and output, f32 latent keys and values).
 #[derive(Clone, Copy)]
-pub struct SpecKernels {
+pub struct SpecKernels<E> {
     pub attention_name: &'static str,
-    pub attention: AttentionFn,
+    pub attn_in: AttentionFn<f32, E, f32>,
+    pub attn_self: AttentionFn<f32, f32, f32>,
+    pub attn_out: AttentionFn<E, f32, E>,
 }
 
-pub type AttentionFn =
-    fn(&Kernels, &Threads, &[f32], usize, usize, usize, &[f32], &[f32], usize, &mut [f32], &PerThread<AttnScratch>);
+pub type AttentionFn<Q, P, O> =
+    fn(&Kernels, &Threads, &[Q], usize, usize, usize, &[P], &[P], usize, &mut [O], &PerThread<AttnScratch>);
 
-impl SpecKernels {
-    pub fn generic() -> SpecKernels {
-        SpecKernels { attention_name: "attn_online_f32_dyn", attention: ops::attention }
+impl<E: Elem> SpecKernels<E> {
+    pub fn generic() -> SpecKernels<E> {
+        SpecKernels {
+            attention_name: if E::IS_F32 { "attn_online_f32_dyn" } else { "attn_online_f16_dyn" },
+            attn_in: ops::attention::<f32, E, f32>,
+            attn_self: ops::attention::<f32, f32, f32>,
+            attn_out: ops::attention::<E, f32, E>,
+        }
     }
 }
 
 /// A spec variant compiled into this build.
-pub struct Compiled {
+pub struct Compiled<E> {
     pub name: &'static str,
-    pub dtype: &'static str,
     pub sizes: sam_spec::StaticSizes,
-    pub kernels: fn(Isa) -> SpecKernels,
+    pub kernels: fn(Isa) -> SpecKernels<E>,
 }
 
 /// The generated modules and their registry (`runtime/build.rs`).
@@ -80,38 +89,39 @@ pub struct EngineOptions {
     pub direct_conv: bool,
 }
 
-/// A spec compiled onto one ISA's kernels with its weights packed.
-pub struct Engine {
+/// A spec compiled onto one ISA's kernels with its weights packed, storing weights and
+/// activations as `E` (`f32`, or `f16` for the half variant).
+pub struct Engine<E: Elem = f32> {
     spec: Spec,
     kern: Kernels,
-    sk: SpecKernels,
+    sk: SpecKernels<E>,
     compiled: Option<&'static str>,
     th: Threads,
-    model: Model,
+    model: Model<E>,
 }
 
-impl std::fmt::Debug for Engine {
+impl<E: Elem> std::fmt::Debug for Engine<E> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Engine({}, {:?}, {:?})", self.spec.name, self.kern.isa, self.th)
+        write!(f, "Engine({}, {}, {:?}, {:?})", self.spec.name, E::DTYPE, self.kern.isa, self.th)
     }
 }
 
 /// One image's features: tokens, refinement features and, for a target, its projections.
 #[derive(Debug, Clone, Default)]
-pub struct EncodedImage {
+pub struct EncodedImage<E = f32> {
     pub width: usize,
     pub height: usize,
     /// `[T × D]` tokens, T = (height/4)·(width/4), row-major over the grid.
-    pub tokens: Vec<f32>,
+    pub tokens: Vec<E>,
     /// `[height·width × F]` refinement features (empty without refinement).
-    pub refine: Vec<f32>,
+    pub refine: Vec<E>,
     target_ready: bool,
-    in_kp: Vec<f32>,
-    in_vp: Vec<f32>,
-    out_q: Vec<f32>,
+    in_kp: Vec<E>,
+    in_vp: Vec<E>,
+    out_q: Vec<E>,
 }
 
-impl EncodedImage {
+impl<E> EncodedImage<E> {
     pub fn grid(&self) -> (usize, usize) {
         (self.height / TOKEN_STRIDE, self.width / TOKEN_STRIDE)
     }
@@ -119,13 +129,19 @@ impl EncodedImage {
         let (h, w) = self.grid();
         h * w
     }
+    /// Bytes of the buffers' capacity.
+    pub fn bytes(&self) -> usize {
+        let n: usize = [&self.tokens, &self.refine, &self.in_kp, &self.in_vp, &self.out_q].iter().map(|v| v.capacity()).sum();
+        n * std::mem::size_of::<E>()
+    }
 }
 
 /// Buffers reused across calls; they grow to the largest input seen and then stay.
-pub struct Workspace {
+/// Image-sized ones hold `E`; the per-batch latent buffers (`(M + L) × D`) stay f32.
+pub struct Workspace<E = f32> {
     img: Vec<f32>,
-    cnn: [Vec<f32>; 4],
-    lat: Vec<f32>,
+    cnn: [Vec<E>; 4],
+    lat: Vec<E>,
     pe: [Vec<f32>; 2],
     x: Vec<f32>,
     q: Vec<f32>,
@@ -135,18 +151,32 @@ pub struct Workspace {
     tmp: Vec<f32>,
     kp: Vec<f32>,
     vp: Vec<f32>,
-    tq: Vec<f32>,
-    hout: Vec<f32>,
-    hp: Vec<f32>,
+    tk: Vec<E>,
+    tv: Vec<E>,
+    tq: Vec<E>,
+    hp: Vec<E>,
     best: Vec<(usize, f32)>,
     attn: PerThread<AttnScratch>,
     conv: PerThread<Vec<f32>>,
     mlp: PerThread<Vec<f32>>,
+    stage: Stage,
 }
 
-fn ensure(v: &mut Vec<f32>, n: usize) {
+impl<E: Elem> Workspace<E> {
+    /// Bytes of the buffers' capacity (activations; the engine's weights are not counted).
+    pub fn bytes(&self) -> usize {
+        let e: usize = self.cnn.iter().chain([&self.lat, &self.tk, &self.tv, &self.tq, &self.hp]).map(|v| v.capacity()).sum();
+        let f: usize = [&self.img, &self.pe[0], &self.pe[1], &self.x, &self.q, &self.k, &self.v, &self.att, &self.tmp, &self.kp, &self.vp]
+            .iter()
+            .map(|v| v.capacity())
+            .sum();
+        e * std::mem::size_of::<E>() + f * 4
+    }
+}
+
+fn ensure<T: Copy + Default>(v: &mut Vec<T>, n: usize) {
     if v.len() < n {
-        v.resize(n, 0.0);
+        v.resize(n, T::default());
     }
 }
 
@@ -171,20 +201,20 @@ impl BatchMatches {
     }
 }
 
-impl Engine {
-    pub fn new(spec: &Spec, weights: &Weights, opts: &EngineOptions) -> Result<Engine, EngineError> {
+impl<E: Elem> Engine<E> {
+    pub fn new(spec: &Spec, weights: &Weights, opts: &EngineOptions) -> Result<Engine<E>, EngineError> {
         let isa = opts.isa.unwrap_or_else(Isa::detect);
         let kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
         let th = Threads::new(opts.threads).map_err(EngineError::Threads)?;
         let model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
         let sizes = sam_spec::StaticSizes::of(spec);
-        let found = compiled::COMPILED.iter().find(|c| c.sizes == sizes && c.dtype == "f32");
+        let found = E::compiled().iter().find(|c| c.sizes == sizes);
         let sk = found.map_or_else(SpecKernels::generic, |c| (c.kernels)(isa));
         Ok(Engine { spec: spec.clone(), kern, sk, compiled: found.map(|c| c.name), th, model })
     }
 
     /// From safetensors bytes (a file read, or `include_bytes!`), checked against the schema.
-    pub fn from_bytes(spec: &Spec, bytes: &[u8], opts: &EngineOptions) -> Result<Engine, EngineError> {
+    pub fn from_bytes(spec: &Spec, bytes: &[u8], opts: &EngineOptions) -> Result<Engine<E>, EngineError> {
         let w = Weights::from_bytes(spec, bytes)?;
         Engine::new(spec, &w, opts)
     }
@@ -206,12 +236,21 @@ impl Engine {
     pub fn attention_kernel(&self) -> &'static str {
         self.sk.attention_name
     }
+    /// The storage type of weights and activations: `f32` or `f16`.
+    pub fn dtype(&self) -> &'static str {
+        E::DTYPE
+    }
+    /// Bytes of the packed weights.
+    pub fn weight_bytes(&self) -> usize {
+        self.model.bytes()
+    }
 
-    pub fn workspace(&self) -> Workspace {
+    pub fn workspace(&self) -> Workspace<E> {
         let n = self.th.count();
         let dh = self.spec.head_dim();
         let (d, f) = (self.spec.d_model(), self.spec.latent.mlp_hidden);
         let mut conv = 0;
+        let mut widest = d;
         let mut cnns = vec![&self.model.backbone];
         if let Some((c, _)) = &self.model.refinement {
             cnns.push(c);
@@ -230,7 +269,11 @@ impl Engine {
                     }
                 }
             }
+            widest = cnn.taps.iter().fold(widest, |m, &(c, _)| m.max(c));
         }
+        let lin = self.model.widest_linear();
+        // Linear staging, the output cross-attention's fused tail, FPN adds, refinement.
+        let stage = ROWS * lin + 2 * ROWS * d + 2 * widest.max(self.spec.refinement.fpn_channels);
         Workspace {
             img: vec![],
             cnn: Default::default(),
@@ -244,18 +287,20 @@ impl Engine {
             tmp: vec![],
             kp: vec![],
             vp: vec![],
+            tk: vec![],
+            tv: vec![],
             tq: vec![],
-            hout: vec![],
             hp: vec![],
             best: vec![],
             attn: PerThread::new(n, || AttnScratch::new(dh)),
             conv: PerThread::new(n, || vec![0.0; conv]),
             mlp: PerThread::new(n, || vec![0.0; ROWS * (f + d)]),
+            stage: PerThread::new(n, || vec![0.0; stage]),
         }
     }
 
     /// Backbone, positional encoding and refinement features of one prepared image.
-    pub fn encode(&self, img: &Prepared, ws: &mut Workspace, out: &mut EncodedImage) -> Result<(), EngineError> {
+    pub fn encode(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
         let s = &self.spec;
         let (w, h, c) = (img.width, img.height, img.channels);
         let div = s.input.divisible_by;
@@ -290,7 +335,7 @@ impl Engine {
                 row[..cv].copy_from_slice(&feats[ti * cv..(ti + 1) * cv]);
             }
         }
-        // Positional encoding of the grid.
+        // Positional encoding of the grid (f32: T × a few dozen channels).
         let [pa, pb] = &mut ws.pe;
         let widest = self.model.positional.iter().map(|l| l.n).max().unwrap_or(2).max(2);
         ensure(pa, t * widest);
@@ -306,7 +351,7 @@ impl Engine {
         let nl = self.model.positional.len();
         let mut width = 2;
         for (i, l) in self.model.positional.iter().enumerate() {
-            ops::linear(k, th, l, &pa[..], width, t, &mut pb[..], l.n);
+            ops::linear(k, th, l, &pa[..], width, t, &mut pb[..], l.n, &ws.stage);
             if i + 1 < nl {
                 for v in &mut pb[..t * l.n] {
                     *v = v.max(0.0);
@@ -319,23 +364,31 @@ impl Engine {
         for (ti, row) in out.tokens[..t * d].chunks_exact_mut(d).enumerate() {
             let pe = &pa[ti * cp..(ti + 1) * cp];
             match self.model.layout {
-                Layout::Concat => row[cv..].copy_from_slice(pe),
-                Layout::Add => row.iter_mut().zip(pe).for_each(|(a, b)| *a += b),
+                Layout::Concat => E::store(k, pe, &mut row[cv..]),
+                Layout::Add => {
+                    let sum = &mut pb[..d];
+                    E::load(k, row, sum);
+                    sum.iter_mut().zip(pe).for_each(|(a, b)| *a += b);
+                    E::store(k, sum, row);
+                }
             }
         }
         // Refinement CNN + FPN.
         if let Some((cnn, laterals)) = &self.model.refinement {
             let fc = s.refinement.fpn_channels;
             ensure(&mut out.refine, w * h * fc);
-            out.refine[..w * h * fc].fill(0.0);
+            out.refine[..w * h * fc].fill(E::default());
             self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
         }
         Ok(())
     }
 
     /// Runs a CNN on `ws.img`; the last stage's output ends in `ws.cnn[0]`. With an FPN,
-    /// every stage's lateral is added, upsampled (nearest), into `fpn`.
-    fn run_cnn(&self, cnn: &Cnn, h: usize, w: usize, cin: usize, ws: &mut Workspace, mut fpn: Option<(&Vec<pack::Linear>, &mut Vec<f32>)>) {
+    /// every stage's lateral is added, upsampled (nearest), into `fpn`. A first plain
+    /// convolution reads the f32 image itself (its few channels would make widening
+    /// patch by patch costly); otherwise the image is stored as `E` first.
+    #[allow(clippy::type_complexity)]
+    fn run_cnn(&self, cnn: &Cnn<E>, h: usize, w: usize, cin: usize, ws: &mut Workspace<E>, mut fpn: Option<(&Vec<pack::Linear<E>>, &mut Vec<E>)>) {
         let (k, th) = (&self.kern, &self.th);
         // The largest activation: any stage's input or output, at the input's resolution.
         let mut max_px_c = 0;
@@ -348,14 +401,21 @@ impl Engine {
         for b in ws.cnn.iter_mut() {
             ensure(b, max_px_c);
         }
-        let Workspace { img, cnn: bufs, lat, conv: scratch, .. } = ws;
+        let Workspace { img, cnn: bufs, lat, conv: scratch, stage, .. } = ws;
         let [cur, t1, ds, nxt] = bufs;
-        cur[..h * w * cin].copy_from_slice(&img[..h * w * cin]);
+        let direct_first = matches!(cnn.layers.first(), Some(Layer::Conv(_)));
+        if !direct_first {
+            E::store(k, &img[..h * w * cin], &mut cur[..h * w * cin]);
+        }
         let (mut ch, mut cw) = (h, w);
         for (i, layer) in cnn.layers.iter().enumerate() {
             match layer {
                 Layer::Conv(c) => {
-                    ops::conv(k, th, c, cur, ch, cw, nxt, None, c.relu, scratch);
+                    if i == 0 && direct_first {
+                        ops::conv(k, th, c, &img[..h * w * cin], ch, cw, nxt, None, c.relu, scratch);
+                    } else {
+                        ops::conv(k, th, c, cur, ch, cw, nxt, None, c.relu, scratch);
+                    }
                     std::mem::swap(cur, nxt);
                     ch /= c.stride;
                     cw /= c.stride;
@@ -364,7 +424,7 @@ impl Engine {
                     for b in blocks {
                         let s = b.conv1.stride;
                         ops::conv(k, th, &b.conv1, cur, ch, cw, t1, None, true, scratch);
-                        let short: &[f32] = match &b.downsample {
+                        let short: &[E] = match &b.downsample {
                             Some(dc) => {
                                 ops::conv(k, th, dc, cur, ch, cw, ds, None, false, scratch);
                                 ds
@@ -382,14 +442,14 @@ impl Engine {
                 let l = &laterals[i];
                 let stride = h / ch;
                 ensure(lat, ch * cw * l.n);
-                ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n);
-                ops::add_upsampled(th, &mut out[..h * w * l.n], h, w, l.n, lat, stride);
+                ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n, stage);
+                ops::add_upsampled(k, th, &mut out[..h * w * l.n], h, w, l.n, lat, stride, stage);
             }
         }
     }
 
     /// Computes the target-only projections of an encoded image, once.
-    pub fn prepare_target(&self, ws: &mut Workspace, enc: &mut EncodedImage) {
+    pub fn prepare_target(&self, ws: &mut Workspace<E>, enc: &mut EncodedImage<E>) {
         if enc.target_ready {
             return;
         }
@@ -398,18 +458,18 @@ impl Engine {
         let (d, heads) = (s.d_model(), s.latent.heads);
         let t = enc.tokens_len();
         if let Some(a) = &self.model.input_ca {
-            ensure(&mut ws.k, t * d);
-            ensure(&mut ws.v, t * d);
-            ops::linear(k, th, &a.k, &enc.tokens, d, t, &mut ws.k, d);
-            ops::slinear(k, th, &a.v, &enc.tokens, t, &mut ws.v);
+            ensure(&mut ws.tk, t * d);
+            ensure(&mut ws.tv, t * d);
+            ops::linear(k, th, &a.k, &enc.tokens, d, t, &mut ws.tk, d, &ws.stage);
+            ops::slinear(k, th, &a.v, &enc.tokens, t, &mut ws.tv, &ws.stage);
             let (kl, vl) = ops::heads_len(k, t, d, heads);
             ensure(&mut enc.in_kp, kl);
             ensure(&mut enc.in_vp, vl);
-            ops::pack_heads(k, th, &ws.k, &ws.v, t, d, heads, &mut enc.in_kp, &mut enc.in_vp);
+            ops::pack_heads(k, th, &ws.tk, &ws.tv, t, d, heads, &mut enc.in_kp, &mut enc.in_vp);
         }
         if let Some(a) = &self.model.output_ca {
             ensure(&mut enc.out_q, t * d);
-            ops::linear(k, th, &a.q, &enc.tokens, d, t, &mut enc.out_q, d);
+            ops::linear(k, th, &a.q, &enc.tokens, d, t, &mut enc.out_q, d, &ws.stage);
         }
         enc.target_ready = true;
     }
@@ -418,9 +478,9 @@ impl Engine {
     /// With `maps`, the `[Lq × T]` correspondence maps are written there too.
     pub fn match_batch(
         &self,
-        ws: &mut Workspace,
-        source: &EncodedImage,
-        target: &mut EncodedImage,
+        ws: &mut Workspace<E>,
+        source: &EncodedImage<E>,
+        target: &mut EncodedImage<E>,
         queries: &[[usize; 2]],
         out: &mut BatchMatches,
         maps: Option<&mut [f32]>,
@@ -443,65 +503,76 @@ impl Engine {
         let t = target.tokens_len();
         let (_, sgw) = source.grid();
         for b in [&mut ws.x, &mut ws.q, &mut ws.k, &mut ws.v, &mut ws.att, &mut ws.tmp] {
-            ensure(b, n.max(t) * d);
+            ensure(b, n * d);
         }
         // Latents, then the query descriptors.
         ws.x[..m * d].copy_from_slice(&self.model.latents);
         for (i, &[x, y]) in queries.iter().enumerate() {
             let cell = (y / TOKEN_STRIDE) * sgw + x / TOKEN_STRIDE;
-            ws.x[(m + i) * d..(m + i + 1) * d].copy_from_slice(&source.tokens[cell * d..(cell + 1) * d]);
+            E::load(k, &source.tokens[cell * d..(cell + 1) * d], &mut ws.x[(m + i) * d..(m + i + 1) * d]);
         }
         if let Some(a) = &self.model.input_ca {
-            ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d);
-            (self.sk.attention)(k, th, &ws.q, n, d, heads, &target.in_kp, &target.in_vp, t, &mut ws.att, &ws.attn);
+            ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d, &ws.stage);
+            (self.sk.attn_in)(k, th, &ws.q, n, d, heads, &target.in_kp, &target.in_vp, t, &mut ws.att, &ws.attn);
             self.attention_tail(a, ws, n, eps);
         }
         let (kl, vl) = ops::heads_len(k, n, d, heads);
         ensure(&mut ws.kp, kl);
         ensure(&mut ws.vp, vl);
         for a in &self.model.self_layers {
-            ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d);
-            ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d);
-            ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v);
+            ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d, &ws.stage);
+            ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d, &ws.stage);
+            ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v, &ws.stage);
             ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
-            (self.sk.attention)(k, th, &ws.q, n, d, heads, &ws.kp, &ws.vp, n, &mut ws.att, &ws.attn);
+            (self.sk.attn_self)(k, th, &ws.q, n, d, heads, &ws.kp, &ws.vp, n, &mut ws.att, &ws.attn);
             self.attention_tail(a, ws, n, eps);
         }
-        // Output cross-attention: the target reads the latents.
-        ensure(&mut ws.hout, t * d);
-        match &self.model.output_ca {
-            Some(a) => {
-                ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d);
-                ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v);
-                ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
-                ensure(&mut ws.tq, t * d);
-                (self.sk.attention)(k, th, &target.out_q, t, d, heads, &ws.kp, &ws.vp, n, &mut ws.tq, &ws.attn);
-                ops::slinear(k, th, &a.o, &ws.tq, t, &mut ws.hout);
-                let hp = SyncPtr::new(&mut ws.hout);
-                th.run(t.div_ceil(ROWS), &|task, _| {
-                    let (r0, r1) = (task * ROWS, ((task + 1) * ROWS).min(t));
-                    // SAFETY: the task owns rows r0..r1.
-                    let rows = unsafe { hp.slice(r0 * d, (r1 - r0) * d) };
-                    ops::norm_rows(k, &a.norm1, rows, d, eps);
-                });
-            }
-            None => ws.hout[..t * d].copy_from_slice(&target.tokens[..t * d]),
-        }
-        // Correlation fused with the argmax.
+        // Output cross-attention: the target reads the latents; its output projection and
+        // norm are fused with the packing of the correlation's panels, block by block.
         let nr = k.gemm.nr;
         ensure(&mut ws.hp, packed_len(d, t, nr));
-        {
-            let hptr = SyncPtr::new(&mut ws.hp);
-            let hout = &ws.hout;
-            let panels = t.div_ceil(nr);
-            let per = 16;
-            th.run(panels.div_ceil(per), &|task, _| {
-                let (p0, p1) = (task * per, ((task + 1) * per).min(panels));
-                let cols = (p1 * nr).min(t) - p0 * nr;
-                // SAFETY: the task owns panels p0..p1.
-                let dst = unsafe { hptr.slice(p0 * d * nr, (p1 - p0) * d * nr) };
-                pack_b_transposed(dst, &hout[p0 * nr * d..], d, cols, d, nr);
-            });
+        match &self.model.output_ca {
+            Some(a) => {
+                ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d, &ws.stage);
+                ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v, &ws.stage);
+                ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
+                ensure(&mut ws.tq, t * d);
+                (self.sk.attn_out)(k, th, &target.out_q, t, d, heads, &ws.kp, &ws.vp, n, &mut ws.tq, &ws.attn);
+                let hptr = SyncPtr::new(&mut ws.hp);
+                let (tq, stage) = (&ws.tq, &ws.stage);
+                th.run(t.div_ceil(ROWS), &|task, slot| {
+                    let (r0, r1) = (task * ROWS, ((task + 1) * ROWS).min(t));
+                    let rows = r1 - r0;
+                    // SAFETY: ROWS is a multiple of nr, so the task owns the panels of
+                    // rows r0..r1, and its slot's staging.
+                    let buf = unsafe { stage.get(slot) };
+                    let (hb, rest) = buf.split_at_mut(ROWS * d);
+                    let (pb, lbuf) = rest.split_at_mut(ROWS * d);
+                    let hb = &mut hb[..rows * d];
+                    ops::slinear_rows(k, &a.o, &tq[r0 * d..r1 * d], rows, hb, lbuf);
+                    ops::norm_rows(k, &a.norm1, hb, d, eps);
+                    let len = packed_len(d, rows, nr);
+                    let dst = unsafe { hptr.slice((r0 / nr) * d * nr, len) };
+                    match E::as_f32_mut(dst) {
+                        Some(df) => pack_b_transposed(df, hb, d, rows, d, nr),
+                        None => {
+                            pack_b_transposed(&mut pb[..len], hb, d, rows, d, nr);
+                            E::store(k, &pb[..len], dst);
+                        }
+                    }
+                });
+            }
+            None => {
+                let hptr = SyncPtr::new(&mut ws.hp);
+                let tokens = &target.tokens;
+                th.run(t.div_ceil(ROWS), &|task, _| {
+                    let (r0, r1) = (task * ROWS, ((task + 1) * ROWS).min(t));
+                    let len = packed_len(d, r1 - r0, nr);
+                    // SAFETY: as above.
+                    let dst = unsafe { hptr.slice((r0 / nr) * d * nr, len) };
+                    pack_b_transposed(dst, &tokens[r0 * d..], d, r1 - r0, d, nr);
+                });
+            }
         }
         if ws.best.len() < lq {
             ws.best.resize(lq, (0, 0.0));
@@ -517,8 +588,8 @@ impl Engine {
         }
         if self.model.refinement.is_some() {
             out.refined.resize(lq, [0.0; 2]);
-            ops::refine(th, &source.refine, &target.refine, source.width, target.width, target.height,
-                s.refinement.fpn_channels, s.refinement.window, queries, &out.coarse, &mut out.refined);
+            ops::refine(k, th, &source.refine, &target.refine, source.width, target.width, target.height,
+                s.refinement.fpn_channels, s.refinement.window, queries, &out.coarse, &mut out.refined, &ws.stage);
         } else {
             out.refined.extend_from_slice(&out.coarse);
         }
@@ -526,11 +597,11 @@ impl Engine {
     }
 
     /// `x = norm1(x + o(att))`, then (with an MLP) `x = norm2(x + down(gelu(up(x))))`,
-    /// fused per block of rows.
-    fn attention_tail(&self, a: &Attention, ws: &mut Workspace, n: usize, eps: f32) {
+    /// fused per block of rows (all f32: `(M + L) × D`).
+    fn attention_tail(&self, a: &Attention<E>, ws: &mut Workspace<E>, n: usize, eps: f32) {
         let (k, th) = (&self.kern, &self.th);
         let d = self.spec.d_model();
-        ops::slinear(k, th, &a.o, &ws.att, n, &mut ws.tmp);
+        ops::slinear(k, th, &a.o, &ws.att, n, &mut ws.tmp, &ws.stage);
         let xp = SyncPtr::new(&mut ws.x);
         let (tmp, mlp) = (&ws.tmp, &ws.mlp);
         let f = self.spec.latent.mlp_hidden;
@@ -547,13 +618,13 @@ impl Engine {
             if let Some(mm) = &a.mlp {
                 let sc = unsafe { mlp.get(slot) };
                 let (hbuf, ybuf) = sc.split_at_mut(ROWS * f);
-                ops::slinear_rows(k, &mm.up, x, rows, hbuf);
+                ops::slinear_rows(k, &mm.up, x, rows, hbuf, &mut []);
                 if gelu {
                     (k.gelu)(&mut hbuf[..rows * f]);
                 } else {
                     hbuf[..rows * f].iter_mut().for_each(|v| *v = v.max(0.0));
                 }
-                ops::slinear_rows(k, &mm.down, hbuf, rows, ybuf);
+                ops::slinear_rows(k, &mm.down, hbuf, rows, ybuf, &mut []);
                 for (v, y) in x.iter_mut().zip(&ybuf[..rows * d]) {
                     *v += y;
                 }

@@ -1,10 +1,17 @@
 //! Layer ops built from the kernels: every op splits its output into tasks of fixed size
 //! (never sized by the thread count), so results are identical for any number of threads.
 
+//!
+//! Buffers are of the engine's storage type (f32, or half in the f16 variant); every op
+//! widens what it reads into f32 blocks, computes in f32 and rounds what it stores.
+
 use super::pack::{Conv, Linear, NormW, SLinear};
-use crate::kernels::micro::MicroFn;
 use super::threads::{PerThread, SyncPtr, Threads};
-use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Kernels, Panels};
+use crate::kernels::elem::{read, Elem};
+use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Gemm, Kernels, Panels};
+
+/// Per-thread f32 staging for the ops that read or write half buffers.
+pub type Stage = PerThread<Vec<f32>>;
 
 /// Rows per task for token-wise ops.
 pub const ROWS: usize = 64;
@@ -15,41 +22,76 @@ pub const BK: usize = 256;
 pub const PIX: usize = 64;
 
 /// `y[m × n] = x[m × k] · Wᵀ + b` (stride `ldx` / `ldy`).
-pub fn linear(kern: &Kernels, th: &Threads, lin: &Linear, x: &[f32], ldx: usize, m: usize, y: &mut [f32], ldy: usize) {
+#[allow(clippy::too_many_arguments)]
+pub fn linear<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, th: &Threads, lin: &Linear<W>, x: &[X], ldx: usize, m: usize, y: &mut [Y], ldy: usize, stage: &Stage) {
     let yp = SyncPtr::new(y);
     let ylen = y.len();
-    th.run(m.div_ceil(ROWS), &|t, _| {
+    th.run(m.div_ceil(ROWS), &|t, slot| {
         let (r0, r1) = (t * ROWS, ((t + 1) * ROWS).min(m));
-        // SAFETY: task t owns rows r0..r1 of y.
+        // SAFETY: task t owns rows r0..r1 of y, and its slot's staging.
         let yt = unsafe { yp.slice(r0 * ldy, (ylen - r0 * ldy).min((r1 - r0) * ldy)) };
-        linear_rows(kern, lin, &x[r0 * ldx..], ldx, r1 - r0, yt, ldy);
+        let buf = unsafe { stage.get(slot) };
+        linear_rows(kern, lin, &x[r0 * ldx..], ldx, r1 - r0, yt, ldy, buf);
     });
 }
 
-/// Single-threaded [`linear`] on a block of rows.
-pub fn linear_rows(kern: &Kernels, lin: &Linear, x: &[f32], ldx: usize, m: usize, y: &mut [f32], ldy: usize) {
-    kern.gemm.run(m, x, ldx, lin.panels(), y, ldy, false);
-    for r in 0..m {
-        for (v, b) in y[r * ldy..r * ldy + lin.n].iter_mut().zip(&lin.bias) {
-            *v += b;
+/// Staging floats [`linear_rows`] needs for `m` rows (none when all is f32).
+pub fn linear_stage<X: Elem, Y: Elem>(m: usize, k: usize, n: usize) -> usize {
+    (if X::IS_F32 { 0 } else { m * k }) + if Y::IS_F32 { 0 } else { m * n }
+}
+
+/// Single-threaded [`linear`] on a block of rows; `buf` holds [`linear_stage`] floats.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, lin: &Linear<W>, x: &[X], ldx: usize, m: usize, y: &mut [Y], ldy: usize, buf: &mut [f32]) {
+    let (k, n) = (lin.k, lin.n);
+    let (xa, cbuf) = buf.split_at_mut(if X::IS_F32 { 0 } else { m * k });
+    let (a, lda): (&[f32], usize) = match X::as_f32(x) {
+        Some(xf) => (xf, ldx),
+        None => {
+            for r in 0..m {
+                X::load(kern, &x[r * ldx..r * ldx + k], &mut xa[r * k..(r + 1) * k]);
+            }
+            (xa, k)
+        }
+    };
+    match Y::as_f32_mut(y) {
+        Some(yf) => {
+            kern.gemm.run(m, a, lda, lin.panels(), yf, ldy, false);
+            for r in 0..m {
+                for (v, b) in yf[r * ldy..r * ldy + n].iter_mut().zip(&lin.bias) {
+                    *v += b;
+                }
+            }
+        }
+        None => {
+            let c = &mut cbuf[..m * n];
+            kern.gemm.run(m, a, lda, lin.panels(), c, n, false);
+            for r in 0..m {
+                let row = &mut c[r * n..(r + 1) * n];
+                for (v, b) in row.iter_mut().zip(&lin.bias) {
+                    *v += b;
+                }
+                Y::store(kern, row, &mut y[r * ldy..r * ldy + n]);
+            }
         }
     }
 }
 
 /// Structured linear on a block of rows: each output half from the input halves it keeps.
-pub fn slinear_rows(kern: &Kernels, s: &SLinear, x: &[f32], m: usize, y: &mut [f32]) {
+pub fn slinear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, s: &SLinear<W>, x: &[X], m: usize, y: &mut [Y], buf: &mut [f32]) {
     for h in &s.halves {
-        linear_rows(kern, &h.lin, &x[h.in_off..], s.inp, m, &mut y[h.out_off..], s.out);
+        linear_rows(kern, &h.lin, &x[h.in_off..], s.inp, m, &mut y[h.out_off..], s.out, buf);
     }
 }
 
-pub fn slinear(kern: &Kernels, th: &Threads, s: &SLinear, x: &[f32], m: usize, y: &mut [f32]) {
+pub fn slinear<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, th: &Threads, s: &SLinear<W>, x: &[X], m: usize, y: &mut [Y], stage: &Stage) {
     let yp = SyncPtr::new(y);
-    th.run(m.div_ceil(ROWS), &|t, _| {
+    th.run(m.div_ceil(ROWS), &|t, slot| {
         let (r0, r1) = (t * ROWS, ((t + 1) * ROWS).min(m));
-        // SAFETY: task t owns rows r0..r1 of y.
+        // SAFETY: task t owns rows r0..r1 of y, and its slot's staging.
         let yt = unsafe { yp.slice(r0 * s.out, (r1 - r0) * s.out) };
-        slinear_rows(kern, s, &x[r0 * s.inp..r1 * s.inp], r1 - r0, yt);
+        let buf = unsafe { stage.get(slot) };
+        slinear_rows(kern, s, &x[r0 * s.inp..r1 * s.inp], r1 - r0, yt, buf);
     });
 }
 
@@ -68,29 +110,29 @@ pub fn norm_rows(kern: &Kernels, n: &NormW, x: &mut [f32], d: usize, eps: f32) {
 }
 
 /// Pack `B[k × n]` given element by element (`at(kk, j)`), panels of `nr`.
-pub fn pack_with(dst: &mut [f32], k: usize, n: usize, nr: usize, at: impl Fn(usize, usize) -> f32) {
+pub fn pack_with<T: Copy + Default>(dst: &mut [T], k: usize, n: usize, nr: usize, at: impl Fn(usize, usize) -> T) {
     for p in 0..n.div_ceil(nr) {
         let cols = nr.min(n - p * nr);
         for kk in 0..k {
             let row = &mut dst[(p * k + kk) * nr..(p * k + kk + 1) * nr];
             for (j, v) in row.iter_mut().enumerate() {
-                *v = if j < cols { at(kk, p * nr + j) } else { 0.0 };
+                *v = if j < cols { at(kk, p * nr + j) } else { T::default() };
             }
         }
     }
 }
 
 /// Per-head packing of keys (`Kᵀ`, k = dh) and of half-major values (k = keys).
-pub fn pack_heads(
+pub fn pack_heads<T: Copy + Default + Send + Sync>(
     kern: &Kernels,
     th: &Threads,
-    kproj: &[f32],
-    vproj: &[f32],
+    kproj: &[T],
+    vproj: &[T],
     nk: usize,
     d: usize,
     heads: usize,
-    kp: &mut [f32],
-    vp: &mut [f32],
+    kp: &mut [T],
+    vp: &mut [T],
 ) {
     let (dh, nr) = (d / heads, kern.gemm.nr);
     let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
@@ -119,17 +161,19 @@ pub fn heads_len(kern: &Kernels, nk: usize, d: usize, heads: usize) -> (usize, u
     (heads * packed_len(dh, nk, nr), heads * packed_len(nk, dh, nr))
 }
 
-/// Per-thread attention scratch.
+/// Per-thread attention scratch (`qb`: a widened query block, `ob`: one output row's half).
 pub struct AttnScratch {
     s: Vec<f32>,
     o: Vec<f32>,
     m: Vec<f32>,
     l: Vec<f32>,
+    qb: Vec<f32>,
+    ob: Vec<f32>,
 }
 
 impl AttnScratch {
     pub fn new(dh: usize) -> Self {
-        AttnScratch { s: vec![0.0; BQ * BK], o: vec![0.0; BQ * dh], m: vec![0.0; BQ], l: vec![0.0; BQ] }
+        AttnScratch { s: vec![0.0; BQ * BK], o: vec![0.0; BQ * dh], m: vec![0.0; BQ], l: vec![0.0; BQ], qb: vec![0.0; BQ * dh], ob: vec![0.0; dh] }
     }
 }
 
@@ -163,44 +207,44 @@ impl Dim for Dyn {
 /// `out` is half-major `[nq × d]` like the values. The generic entry point; the generated
 /// code calls [`attention_with`] with the head width fixed.
 #[allow(clippy::too_many_arguments)]
-pub fn attention(
+pub fn attention<Q: Elem, P: Elem, O: Elem>(
     kern: &Kernels,
     th: &Threads,
-    q: &[f32],
+    q: &[Q],
     nq: usize,
     d: usize,
     heads: usize,
-    kp: &[f32],
-    vp: &[f32],
+    kp: &[P],
+    vp: &[P],
     nk: usize,
-    out: &mut [f32],
+    out: &mut [O],
     scratch: &PerThread<AttnScratch>,
 ) {
-    attention_with(kern, th, q, nq, d, heads, kp, vp, nk, out, scratch, Dyn(d / heads), kern.gemm.kernel)
+    attention_with(kern, th, q, nq, d, heads, kp, vp, nk, out, scratch, Dyn(d / heads), kern.gemm)
 }
 
-/// [`attention`] with the head width `dh` as a [`Dim`] and the score tile's microkernel
-/// `qk` (of the engine's ISA; a depth-specialised one in generated code).
+/// [`attention`] with the head width `dh` as a [`Dim`] and the score tile's GEMM `qk` (of
+/// the engine's ISA; depth-specialised microkernels in generated code). Queries `Q`, key
+/// and value panels `P` and the output `O` are each f32 or half.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-pub fn attention_with<H: Dim>(
+pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
     kern: &Kernels,
     th: &Threads,
-    q: &[f32],
+    q: &[Q],
     nq: usize,
     d: usize,
     heads: usize,
-    kp: &[f32],
-    vp: &[f32],
+    kp: &[P],
+    vp: &[P],
     nk: usize,
-    out: &mut [f32],
+    out: &mut [O],
     scratch: &PerThread<AttnScratch>,
     head_dim: H,
-    qk: MicroFn,
+    qk: Gemm,
 ) {
     let (dh, nr) = (head_dim.get(), kern.gemm.nr);
     assert_eq!(dh * heads, d, "head width");
-    let qk = crate::kernels::Gemm { kernel: qk, ..kern.gemm };
     let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
     let blocks = nq.div_ceil(BQ);
     let optr = SyncPtr::new(out);
@@ -209,7 +253,17 @@ pub fn attention_with<H: Dim>(
         let (q0, rows) = (qb * BQ, BQ.min(nq - qb * BQ));
         // SAFETY: one task per slot at a time.
         let sc = unsafe { scratch.get(slot) };
-        let AttnScratch { s, o, m, l } = sc;
+        let AttnScratch { s, o, m, l, qb, ob } = sc;
+        let (qa, lda): (&[f32], usize) = match Q::as_f32(q) {
+            Some(qf) => (&qf[q0 * d + h * dh..], d),
+            None => {
+                for r in 0..rows {
+                    let src = (q0 + r) * d + h * dh;
+                    Q::load(kern, &q[src..src + dh], &mut qb[r * dh..(r + 1) * dh]);
+                }
+                (&qb[..], dh)
+            }
+        };
         m.fill(f32::NEG_INFINITY);
         l.fill(0.0);
         o.fill(0.0);
@@ -217,7 +271,7 @@ pub fn attention_with<H: Dim>(
         let vpan = Panels::new(&vp[h * vlen..(h + 1) * vlen], nk, dh, nr);
         for k0 in (0..nk).step_by(BK) {
             let kn = BK.min(nk - k0);
-            qk.run(rows, &q[q0 * d + h * dh..], d, kpan.cols(k0, kn), s, BK, false);
+            qk.run(rows, qa, lda, kpan.cols(k0, kn), s, BK, false);
             for r in 0..rows {
                 let row = &mut s[r * BK..r * BK + kn];
                 let mx = (kern.row_max)(row);
@@ -237,27 +291,28 @@ pub fn attention_with<H: Dim>(
             let inv = 1.0 / l[r];
             // SAFETY: task (h, qb) owns head h's columns of rows q0..q0+rows.
             let dst = unsafe { optr.slice((q0 + r) * d, d) };
-            for j in 0..half {
-                dst[h * half + j] = o[r * dh + j] * inv;
-                dst[d / 2 + h * half + j] = o[r * dh + half + j] * inv;
+            for (j, v) in ob.iter_mut().enumerate() {
+                *v = o[r * dh + j] * inv;
             }
+            O::store(kern, &ob[..half], &mut dst[h * half..(h + 1) * half]);
+            O::store(kern, &ob[half..], &mut dst[d / 2 + h * half..d / 2 + (h + 1) * half]);
         }
     });
 }
 
 /// Convolution (BatchNorm folded) + optional residual + ReLU, NHWC, as an implicit GEMM:
-/// each task gathers the patches of `PIX` output pixels into a per-thread block and runs
-/// one GEMM on it; the whole-image im2col never exists.
+/// each task gathers the patches of `PIX` output pixels into a per-thread block (widened to
+/// f32) and runs one GEMM on it; the whole-image im2col never exists.
 #[allow(clippy::too_many_arguments)]
-pub fn conv(
+pub fn conv<W: Elem, X: Elem, Y: Elem>(
     kern: &Kernels,
     th: &Threads,
-    c: &Conv,
-    x: &[f32],
+    c: &Conv<W>,
+    x: &[X],
     h: usize,
     w: usize,
-    y: &mut [f32],
-    residual: Option<&[f32]>,
+    y: &mut [Y],
+    residual: Option<&[Y]>,
     relu: bool,
     scratch: &PerThread<Vec<f32>>,
 ) {
@@ -270,65 +325,87 @@ pub fn conv(
     let (k, cin, cout, ks) = (c.lin.k, c.cin, c.cout, c.kernel);
     let pad = ks / 2;
     let npx = ho * wo;
-    let direct = ks == 1 && c.stride == 1;
+    let direct = ks == 1 && c.stride == 1 && X::IS_F32;
     let yp = SyncPtr::new(y);
     th.run(npx.div_ceil(PIX), &|t, slot| {
         let (p0, p1) = (t * PIX, ((t + 1) * PIX).min(npx));
         let n = p1 - p0;
-        // SAFETY: task t owns output pixels p0..p1.
+        // SAFETY: task t owns output pixels p0..p1; one task per slot at a time.
         let yt = unsafe { yp.slice(p0 * cout, n * cout) };
-        let a: &[f32] = if direct {
-            &x[p0 * cin..p1 * cin]
-        } else {
-            // SAFETY: one task per slot at a time.
-            let buf = unsafe { scratch.get(slot) };
-            for (i, p) in (p0..p1).enumerate() {
-                let (oy, ox) = (p / wo, p % wo);
-                let row = &mut buf[i * k..(i + 1) * k];
-                for ky in 0..ks {
-                    let iy = (oy * c.stride + ky) as isize - pad as isize;
-                    for kx in 0..ks {
-                        let ix = (ox * c.stride + kx) as isize - pad as isize;
-                        let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
-                        if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
-                            dst.fill(0.0);
-                        } else {
-                            let s = (iy as usize * w + ix as usize) * cin;
-                            dst.copy_from_slice(&x[s..s + cin]);
+        let buf = unsafe { scratch.get(slot) };
+        let (patches, rest) = buf.split_at_mut(PIX * k);
+        let (tile, resrow) = rest.split_at_mut(PIX * cout);
+        let a: &[f32] = match (direct, X::as_f32(x)) {
+            (true, Some(xf)) => &xf[p0 * cin..p1 * cin],
+            _ => {
+                for (i, p) in (p0..p1).enumerate() {
+                    let (oy, ox) = (p / wo, p % wo);
+                    let row = &mut patches[i * k..(i + 1) * k];
+                    for ky in 0..ks {
+                        let iy = (oy * c.stride + ky) as isize - pad as isize;
+                        for kx in 0..ks {
+                            let ix = (ox * c.stride + kx) as isize - pad as isize;
+                            let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
+                            if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
+                                dst.fill(0.0);
+                            } else {
+                                let s = (iy as usize * w + ix as usize) * cin;
+                                X::load(kern, &x[s..s + cin], dst);
+                            }
                         }
                     }
                 }
+                &patches[..n * k]
             }
-            &buf[..n * k]
         };
-        kern.gemm.run(n, a, k, c.lin.panels(), yt, cout, false);
-        for (i, row) in yt.chunks_exact_mut(cout).enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                let mut s = *v + c.lin.bias[j];
-                if let Some(r) = residual {
-                    s += r[(p0 + i) * cout + j];
+        let epilogue = |i: usize, row: &mut [f32], resrow: &mut [f32]| {
+            for (v, b) in row.iter_mut().zip(&c.lin.bias) {
+                *v += b;
+            }
+            if let Some(r) = residual {
+                let r = read(kern, &r[(p0 + i) * cout..(p0 + i + 1) * cout], resrow);
+                for (v, b) in row.iter_mut().zip(r) {
+                    *v += b;
                 }
-                *v = if relu { s.max(0.0) } else { s };
+            }
+            if relu {
+                row.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+        };
+        match Y::as_f32_mut(yt) {
+            Some(yf) => {
+                kern.gemm.run(n, a, k, c.lin.panels(), yf, cout, false);
+                for (i, row) in yf.chunks_exact_mut(cout).enumerate() {
+                    epilogue(i, row, resrow);
+                }
+            }
+            None => {
+                let tile = &mut tile[..n * cout];
+                kern.gemm.run(n, a, k, c.lin.panels(), tile, cout, false);
+                for (i, row) in tile.chunks_exact_mut(cout).enumerate() {
+                    epilogue(i, row, resrow);
+                    Y::store(kern, row, &mut yt[i * cout..(i + 1) * cout]);
+                }
             }
         }
     });
 }
 
-/// Scratch floats a convolution task needs.
-pub fn conv_scratch(c: &Conv) -> usize {
-    (PIX * c.lin.k).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
+/// Scratch floats a convolution task needs: patches, an output tile, a residual row.
+pub fn conv_scratch<W: Elem>(c: &Conv<W>) -> usize {
+    (PIX * (c.lin.k + c.cout) + c.cout).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
 }
 
 /// Best column (first on ties) and its score per row of `q[lq × d] · Hᵀ`, `H` packed
 /// `[d × t]`; with `maps`, the scaled scores are written too. The maps need not exist.
 #[allow(clippy::too_many_arguments)]
-pub fn correlate_argmax(
+pub fn correlate_argmax<P: Elem>(
     kern: &Kernels,
     th: &Threads,
     q: &[f32],
     lq: usize,
     d: usize,
-    hp: Panels,
+    hp: Panels<P>,
     scale: f32,
     best: &mut [(usize, f32)],
     maps: Option<&mut [f32]>,
@@ -369,18 +446,28 @@ pub fn correlate_argmax(
     });
 }
 
-/// `dst[H·W × c] += nearest-upsampled src[(H/s)·(W/s) × c]`.
-pub fn add_upsampled(th: &Threads, dst: &mut [f32], h: usize, w: usize, c: usize, src: &[f32], s: usize) {
+/// `dst[H·W × c] += nearest-upsampled src[(H/s)·(W/s) × c]`; `stage` holds `2c` floats a
+/// thread.
+#[allow(clippy::too_many_arguments)]
+pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, stage: &Stage) {
     let dp = SyncPtr::new(dst);
     let ws = w / s;
-    th.run(h, &|y, _| {
-        // SAFETY: task y owns row y.
+    th.run(h, &|y, slot| {
+        // SAFETY: task y owns row y, and its slot's staging.
         let row = unsafe { dp.slice(y * w * c, w * c) };
+        let buf = unsafe { stage.get(slot) };
+        let (a, b) = buf.split_at_mut(c);
         let srow = &src[(y / s) * ws * c..];
         for x in 0..w {
             let (o, i) = (&mut row[x * c..(x + 1) * c], &srow[(x / s) * c..(x / s + 1) * c]);
-            for (a, b) in o.iter_mut().zip(i) {
-                *a += b;
+            let i = read(kern, i, b);
+            match E::as_f32_mut(o) {
+                Some(of) => of.iter_mut().zip(i).for_each(|(a, b)| *a += b),
+                None => {
+                    E::load(kern, o, a);
+                    a.iter_mut().zip(i).for_each(|(a, b)| *a += b);
+                    E::store(kern, a, o);
+                }
             }
         }
     });
@@ -396,10 +483,11 @@ pub fn window_centre(coarse: [f32; 2], w: usize, h: usize) -> [usize; 2] {
 /// FPN features in the `win × win` window around the coarse match; the best (first on
 /// ties, positions outside the image skipped) is the refined match.
 #[allow(clippy::too_many_arguments)]
-pub fn refine(
+pub fn refine<E: Elem>(
+    kern: &Kernels,
     th: &Threads,
-    src: &[f32],
-    tgt: &[f32],
+    src: &[E],
+    tgt: &[E],
     sw: usize,
     tw: usize,
     thh: usize,
@@ -408,15 +496,19 @@ pub fn refine(
     queries: &[[usize; 2]],
     coarse: &[[f32; 2]],
     out: &mut [[f32; 2]],
+    stage: &Stage,
 ) {
     let optr = out.as_mut_ptr() as usize;
     let r = (win / 2) as isize;
     let per = 32;
-    th.run(queries.len().div_ceil(per), &|task, _| {
+    th.run(queries.len().div_ceil(per), &|task, slot| {
         let (i0, i1) = (task * per, ((task + 1) * per).min(queries.len()));
+        // SAFETY: one task per slot at a time.
+        let buf = unsafe { stage.get(slot) };
+        let (da, tb) = buf.split_at_mut(f);
         for i in i0..i1 {
             let [qx, qy] = queries[i];
-            let desc = &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f];
+            let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
             let [cx, cy] = window_centre(coarse[i], tw, thh);
             let mut best = (f32::NEG_INFINITY, [cx as f32, cy as f32]);
             for dy in -r..=r {
@@ -430,7 +522,7 @@ pub fn refine(
                         continue;
                     }
                     let p = (y as usize * tw + x as usize) * f;
-                    let score = dot(desc, &tgt[p..p + f]);
+                    let score = dot(desc, read(kern, &tgt[p..p + f], tb));
                     if score > best.0 {
                         best = (score, [x as f32, y as f32]);
                     }

@@ -3,7 +3,7 @@
 
 use sam_spec::{Cnn as CnnSpec, Layout, Mask, NormKind, Spec, Stage, BLOCK_NAMES};
 
-use crate::kernels::{pack_b, pack_b_transposed, packed_len, Panels};
+use crate::kernels::{pack_b, pack_b_transposed, packed_len, Elem, Panels};
 use crate::weights::Weights;
 
 const BN_EPS: f32 = 1e-5;
@@ -13,22 +13,27 @@ fn get<'a>(w: &'a Weights, name: &str) -> &'a [f32] {
     &w.tensors.get(name).unwrap_or_else(|| panic!("schema-checked weights lack {name}")).1
 }
 
-/// `y = x Wᵀ + b` with W packed as `Bᵀ` panels.
+/// `y = x Wᵀ + b` with W packed as `Bᵀ` panels of the storage type (biases stay f32).
 #[derive(Debug, Clone)]
-pub struct Linear {
-    pub packed: Vec<f32>,
+pub struct Linear<W = f32> {
+    pub packed: Vec<W>,
     pub k: usize,
     pub n: usize,
     pub nr: usize,
     pub bias: Vec<f32>,
 }
 
-impl Linear {
+impl<W: Elem> Linear<W> {
     /// From a row-major `[n × k]` weight.
     pub fn new(w: &[f32], bias: Vec<f32>, n: usize, k: usize, nr: usize) -> Self {
         let mut packed = vec![0.0; packed_len(k, n, nr)];
         pack_b_transposed(&mut packed, w, k, n, k, nr);
-        Linear { packed, k, n, nr, bias }
+        Linear::from_packed(&packed, k, n, nr, bias)
+    }
+
+    /// From f32 panels, rounded to the storage type once.
+    pub fn from_packed(packed: &[f32], k: usize, n: usize, nr: usize, bias: Vec<f32>) -> Self {
+        Linear { packed: packed.iter().map(|&v| W::from_f32(v)).collect(), k, n, nr, bias }
     }
 
     pub fn load(w: &Weights, p: &str, nr: usize, scale: f32) -> Self {
@@ -38,15 +43,15 @@ impl Linear {
         Linear::new(&weight, bias, n, weight.len() / n, nr)
     }
 
-    pub fn panels(&self) -> Panels<'_> {
+    pub fn panels(&self) -> Panels<'_, W> {
         Panels::new(&self.packed, self.k, self.n, self.nr)
     }
 }
 
 /// One output half of a structured linear layer: the kept input blocks side by side.
 #[derive(Debug, Clone)]
-pub struct SBlock {
-    pub lin: Linear,
+pub struct SBlock<W = f32> {
+    pub lin: Linear<W>,
     /// First input column read (0, or the visual width when only the positional half is read).
     pub in_off: usize,
     pub out_off: usize,
@@ -55,13 +60,13 @@ pub struct SBlock {
 /// A structured linear layer: per output half, one GEMM over the input halves its mask
 /// keeps. Positional outputs under `[[1,1],[0,1]]` read columns `in_v..` only.
 #[derive(Debug, Clone)]
-pub struct SLinear {
-    pub halves: Vec<SBlock>,
+pub struct SLinear<W = f32> {
+    pub halves: Vec<SBlock<W>>,
     pub out: usize,
     pub inp: usize,
 }
 
-impl SLinear {
+impl<W: Elem> SLinear<W> {
     pub fn load(w: &Weights, p: &str, mask: &Mask, out: [usize; 2], inp: [usize; 2], nr: usize) -> Self {
         let bias = get(w, &format!("{p}.bias"));
         let mut halves = Vec::new();
@@ -107,24 +112,24 @@ impl NormW {
 }
 
 #[derive(Debug, Clone)]
-pub struct Mlp {
-    pub up: SLinear,
-    pub down: SLinear,
+pub struct Mlp<W = f32> {
+    pub up: SLinear<W>,
+    pub down: SLinear<W>,
     pub norm2: NormW,
 }
 
 #[derive(Debug, Clone)]
-pub struct Attention {
+pub struct Attention<W = f32> {
     /// Query projection with `1/sqrt(dh)` folded in.
-    pub q: Linear,
-    pub k: Linear,
-    pub v: SLinear,
-    pub o: SLinear,
+    pub q: Linear<W>,
+    pub k: Linear<W>,
+    pub v: SLinear<W>,
+    pub o: SLinear<W>,
     pub norm1: NormW,
-    pub mlp: Option<Mlp>,
+    pub mlp: Option<Mlp<W>>,
 }
 
-impl Attention {
+impl<W: Elem> Attention<W> {
     pub fn load(w: &Weights, p: &str, spec: &Spec, with_mlp: bool, nr: usize) -> Self {
         let d = spec.d_model();
         let st = &spec.structure;
@@ -152,10 +157,10 @@ impl Attention {
 /// A convolution with BatchNorm folded in, as an implicit GEMM: `K = kh·kw·cin` ordered
 /// (ky, kx, ci), packed panels over `cout`.
 #[derive(Debug, Clone)]
-pub struct Conv {
-    pub lin: Linear,
+pub struct Conv<W = f32> {
+    pub lin: Linear<W>,
     /// Winograd weights for 3×3 stride-1 convolutions (unless direct convolution is asked for).
-    pub wino: Option<super::winograd::Winograd>,
+    pub wino: Option<super::winograd::Winograd<W>>,
     pub cin: usize,
     pub cout: usize,
     pub kernel: usize,
@@ -163,7 +168,7 @@ pub struct Conv {
     pub relu: bool,
 }
 
-impl Conv {
+impl<W: Elem> Conv<W> {
     #[allow(clippy::too_many_arguments)]
     pub fn load(w: &Weights, p: &str, conv: &str, bn: &str, cin: usize, cout: usize, kernel: usize, stride: usize, relu: bool, nr: usize, wino: bool) -> Self {
         let wt = get(w, &format!("{p}.{conv}.weight"));
@@ -190,32 +195,32 @@ impl Conv {
         pack_b(&mut packed, &bmat, k, cout, cout, nr);
         let wino = (wino && kernel == 3 && stride == 1 && cin >= 8)
             .then(|| super::winograd::Winograd::new(&bmat, cin, cout, nr));
-        Conv { lin: Linear { packed, k, n: cout, nr, bias }, wino, cin, cout, kernel, stride, relu }
+        Conv { lin: Linear::from_packed(&packed, k, cout, nr, bias), wino, cin, cout, kernel, stride, relu }
     }
 }
 
 #[derive(Debug, Clone)]
-pub struct Block {
-    pub conv1: Conv,
-    pub conv2: Conv,
-    pub downsample: Option<Conv>,
+pub struct Block<W = f32> {
+    pub conv1: Conv<W>,
+    pub conv2: Conv<W>,
+    pub downsample: Option<Conv<W>>,
     pub relu: bool,
 }
 
 #[derive(Debug, Clone)]
-pub enum Layer {
-    Conv(Conv),
-    Residual(Vec<Block>),
+pub enum Layer<W = f32> {
+    Conv(Conv<W>),
+    Residual(Vec<Block<W>>),
 }
 
 #[derive(Debug, Clone)]
-pub struct Cnn {
-    pub layers: Vec<Layer>,
+pub struct Cnn<W = f32> {
+    pub layers: Vec<Layer<W>>,
     /// Channels and cumulative stride after each stage.
     pub taps: Vec<(usize, usize)>,
 }
 
-impl Cnn {
+impl<W: Elem> Cnn<W> {
     pub fn load(w: &Weights, p: &str, spec: &CnnSpec, cin: usize, nr: usize, wino: bool) -> Self {
         let n = spec.stages.len();
         let mut c = cin;
@@ -256,18 +261,18 @@ impl Cnn {
 
 /// Every packed weight of a spec.
 #[derive(Debug, Clone)]
-pub struct Model {
-    pub backbone: Cnn,
-    pub positional: Vec<Linear>,
+pub struct Model<W = f32> {
+    pub backbone: Cnn<W>,
+    pub positional: Vec<Linear<W>>,
     pub layout: Layout,
     pub latents: Vec<f32>,
-    pub input_ca: Option<Attention>,
-    pub self_layers: Vec<Attention>,
-    pub output_ca: Option<Attention>,
-    pub refinement: Option<(Cnn, Vec<Linear>)>,
+    pub input_ca: Option<Attention<W>>,
+    pub self_layers: Vec<Attention<W>>,
+    pub output_ca: Option<Attention<W>>,
+    pub refinement: Option<(Cnn<W>, Vec<Linear<W>>)>,
 }
 
-impl Model {
+impl<W: Elem> Model<W> {
     pub fn load(spec: &Spec, w: &Weights, nr: usize, wino: bool) -> Self {
         let cin = spec.input.color.channels();
         let np = spec.positional.hidden.len() + 1;
@@ -291,5 +296,53 @@ impl Model {
                 (cnn, lat)
             }),
         }
+    }
+}
+
+impl<W: Elem> Model<W> {
+    /// Every packed linear layer (convolutions excluded).
+    fn linears(&self) -> Vec<&Linear<W>> {
+        let mut v: Vec<&Linear<W>> = self.positional.iter().collect();
+        let attns = self.input_ca.iter().chain(&self.self_layers).chain(self.output_ca.iter());
+        for a in attns {
+            v.extend([&a.q, &a.k]);
+            let mut sl = vec![&a.v, &a.o];
+            if let Some(m) = &a.mlp {
+                sl.extend([&m.up, &m.down]);
+            }
+            v.extend(sl.into_iter().flat_map(|s| s.halves.iter().map(|h| &h.lin)));
+        }
+        if let Some((_, lat)) = &self.refinement {
+            v.extend(lat);
+        }
+        v
+    }
+
+    /// The largest `k + n` of any linear layer: the staging it needs per row.
+    pub fn widest_linear(&self) -> usize {
+        self.linears().iter().map(|l| l.k + l.n).max().unwrap_or(0)
+    }
+
+    /// Bytes of every packed weight, bias and norm parameter.
+    pub fn bytes(&self) -> usize {
+        let lin = |l: &Linear<W>| l.packed.len() * std::mem::size_of::<W>() + l.bias.len() * 4;
+        let conv = |c: &Conv<W>| lin(&c.lin) + c.wino.as_ref().map_or(0, |w| w.bytes());
+        let cnn = |c: &Cnn<W>| -> usize {
+            c.layers
+                .iter()
+                .map(|l| match l {
+                    Layer::Conv(c) => conv(c),
+                    Layer::Residual(bs) => bs.iter().map(|b| conv(&b.conv1) + conv(&b.conv2) + b.downsample.as_ref().map_or(0, conv)).sum(),
+                })
+                .sum()
+        };
+        let norm = |n: &NormW| match n {
+            NormW::Split { vis, pos } => 4 * (vis.0.len() + vis.1.len() + pos.0.len() + pos.1.len()),
+            NormW::Full { w, b } => 4 * (w.len() + b.len()),
+        };
+        let attns = self.input_ca.iter().chain(&self.self_layers).chain(self.output_ca.iter());
+        let norms: usize = attns.map(|a| norm(&a.norm1) + a.mlp.as_ref().map_or(0, |m| norm(&m.norm2))).sum();
+        let lins: usize = self.linears().into_iter().map(lin).sum();
+        cnn(&self.backbone) + self.refinement.as_ref().map_or(0, |(c, _)| cnn(c)) + lins + norms + 4 * self.latents.len()
     }
 }

@@ -197,27 +197,32 @@ impl<T> PerThread<T> {
 }
 
 /// A raw pointer that tasks writing disjoint ranges of one buffer can share.
-#[derive(Clone, Copy)]
-pub struct SyncPtr(pub *mut f32);
+pub struct SyncPtr<T = f32>(pub *mut T);
+impl<T> Clone for SyncPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SyncPtr<T> {}
 // SAFETY: users write disjoint ranges only.
-unsafe impl Send for SyncPtr {}
-unsafe impl Sync for SyncPtr {}
+unsafe impl<T> Send for SyncPtr<T> {}
+unsafe impl<T> Sync for SyncPtr<T> {}
 
-impl SyncPtr {
-    pub fn new(s: &mut [f32]) -> Self {
+impl<T> SyncPtr<T> {
+    pub fn new(s: &mut [T]) -> Self {
         SyncPtr(s.as_mut_ptr())
     }
 
     /// # Safety
     /// `off..off + len` is inside the buffer and no other task touches it meanwhile.
     #[allow(clippy::mut_from_ref)]
-    pub unsafe fn slice(&self, off: usize, len: usize) -> &mut [f32] {
+    pub unsafe fn slice(&self, off: usize, len: usize) -> &mut [T] {
         std::slice::from_raw_parts_mut(self.0.add(off), len)
     }
 
     /// # Safety
     /// `i` is inside the buffer and no other task touches it meanwhile.
-    pub unsafe fn write(&self, i: usize, v: f32) {
+    pub unsafe fn write(&self, i: usize, v: T) {
         *self.0.add(i) = v;
     }
 }

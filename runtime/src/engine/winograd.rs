@@ -5,14 +5,14 @@
 //! `V = Bᵀ d B` (input 4×4), `U = G g Gᵀ` (weights, once at load), `Y = Aᵀ (U ⊙ V) A`.
 
 use super::threads::{PerThread, SyncPtr, Threads};
-use crate::kernels::{pack_b, packed_len, Kernels, Panels};
+use crate::kernels::{pack_b, packed_len, Elem, Kernels, Panels};
 pub use crate::kernels::winograd::TILES;
 
 
 #[derive(Debug, Clone)]
-pub struct Winograd {
+pub struct Winograd<W = f32> {
     /// 16 packed `[cin × cout]` matrices `U_ξ`.
-    packed: Vec<f32>,
+    packed: Vec<W>,
     plen: usize,
     cin: usize,
     cout: usize,
@@ -21,7 +21,7 @@ pub struct Winograd {
     zeros: Vec<f32>,
 }
 
-impl Winograd {
+impl<W: Elem> Winograd<W> {
     /// From folded weights `b[(ky·3 + kx)·cin + ci][co]`.
     pub fn new(b: &[f32], cin: usize, cout: usize, nr: usize) -> Self {
         const G: [[f32; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
@@ -47,26 +47,32 @@ impl Winograd {
         for xi in 0..16 {
             pack_b(&mut packed[xi * plen..(xi + 1) * plen], &u[xi * cin * cout..], cin, cout, cout, nr);
         }
-        Winograd { packed, plen, cin, cout, nr, zeros: vec![0.0; cin] }
+        Winograd { packed: packed.iter().map(|&v| W::from_f32(v)).collect(), plen, cin, cout, nr, zeros: vec![0.0; cin] }
     }
 
-    /// Scratch floats per task.
+    /// Bytes of the packed weights.
+    pub fn bytes(&self) -> usize {
+        self.packed.len() * std::mem::size_of::<W>()
+    }
+
+    /// Scratch floats per task: transformed inputs and products, widened input rows, one
+    /// output tile and a residual row.
     pub fn scratch(&self) -> usize {
-        16 * TILES * (self.cin + self.cout)
+        16 * TILES * (self.cin + self.cout) + 16 * self.cin + 5 * self.cout
     }
 
     /// `y = act(conv(x) + bias (+ residual))`, NHWC, `h` and `w` even.
     #[allow(clippy::too_many_arguments)]
-    pub fn run(
+    pub fn run<X: Elem, Y: Elem>(
         &self,
         kern: &Kernels,
         th: &Threads,
-        x: &[f32],
+        x: &[X],
         h: usize,
         w: usize,
         bias: &[f32],
-        y: &mut [f32],
-        residual: Option<&[f32]>,
+        y: &mut [Y],
+        residual: Option<&[Y]>,
         relu: bool,
         scratch: &PerThread<Vec<f32>>,
     ) {
@@ -80,14 +86,16 @@ impl Winograd {
             let p = t1 - t0;
             // SAFETY: one task per slot at a time.
             let buf = unsafe { scratch.get(slot) };
-            let (v, m) = buf.split_at_mut(16 * TILES * cin);
-            (kern.wino_input)(x, h, w, cin, tw, t0, t1, zeros, v);
+            let (v, rest) = buf.split_at_mut(16 * TILES * cin);
+            let (m, rest) = rest.split_at_mut(16 * TILES * cout);
+            let (rows, obuf) = rest.split_at_mut(16 * cin);
+            (X::wino_input(kern))(kern, x, h, w, cin, tw, t0, t1, zeros, rows, v);
             for xi in 0..16 {
                 let panels = Panels::new(&self.packed[xi * self.plen..(xi + 1) * self.plen], cin, cout, self.nr);
                 kern.gemm.run(p, &v[xi * TILES * cin..], cin, panels, &mut m[xi * TILES * cout..], cout, false);
             }
             // SAFETY: tiles t0..t1 (their output pixels) belong to this task only.
-            unsafe { (kern.wino_output)(m, cout, w, tw, t0, t1, bias, residual, relu, yp) };
+            unsafe { (Y::wino_output(kern))(kern, m, cout, w, tw, t0, t1, bias, residual, relu, yp, obuf) };
         });
     }
 }

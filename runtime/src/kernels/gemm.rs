@@ -1,7 +1,8 @@
 //! Packed GEMM on top of the microkernels: `C (+)= A · B` with A row-major and B packed in
 //! panels of NR columns (weights once at load, activations into arena buffers).
 
-use super::micro::MicroFn;
+use super::elem::Elem;
+use super::micro::{MicroFn, MicroFnH};
 use super::Isa;
 
 /// The microkernel of one ISA and its tile.
@@ -11,6 +12,8 @@ pub struct Gemm {
     pub mr: usize,
     pub nr: usize,
     pub kernel: MicroFn,
+    /// The same tile on half panels.
+    pub kernel_h: MicroFnH,
 }
 
 impl std::fmt::Debug for Gemm {
@@ -24,29 +27,29 @@ pub const KC: usize = 256;
 /// M block: MC rows of A (MC × KC floats) stay in L2 across the panels.
 const MC: usize = 96;
 
-/// A packed B: panels of `k × nr` floats, `stride` floats apart, columns past `n` zero.
+/// A packed B: panels of `k × nr` elements, `stride` elements apart, columns past `n` zero.
 /// A stride larger than `k × nr` views a row range (keys `k0..k0+k`) of a taller packing.
 #[derive(Debug, Clone, Copy)]
-pub struct Panels<'a> {
-    pub data: &'a [f32],
+pub struct Panels<'a, T = f32> {
+    pub data: &'a [T],
     pub k: usize,
     pub n: usize,
     pub nr: usize,
     pub stride: usize,
 }
 
-impl<'a> Panels<'a> {
-    pub fn new(data: &'a [f32], k: usize, n: usize, nr: usize) -> Self {
+impl<'a, T> Panels<'a, T> {
+    pub fn new(data: &'a [T], k: usize, n: usize, nr: usize) -> Self {
         Panels { data, k, n, nr, stride: k * nr }
     }
 
     /// Rows `k0..k0 + k` of these panels.
-    pub fn rows(&self, k0: usize, k: usize) -> Panels<'a> {
+    pub fn rows(&self, k0: usize, k: usize) -> Panels<'a, T> {
         Panels { data: &self.data[k0 * self.nr..], k, n: self.n, nr: self.nr, stride: self.stride }
     }
 
     /// Columns `n0..n0 + n` (`n0` a multiple of `nr`).
-    pub fn cols(&self, n0: usize, n: usize) -> Panels<'a> {
+    pub fn cols(&self, n0: usize, n: usize) -> Panels<'a, T> {
         debug_assert_eq!(n0 % self.nr, 0);
         Panels { data: &self.data[(n0 / self.nr) * self.stride..], k: self.k, n, nr: self.nr, stride: self.stride }
     }
@@ -58,38 +61,39 @@ pub fn packed_len(k: usize, n: usize, nr: usize) -> usize {
 }
 
 /// Pack row-major `b[k × n]` (stride `ldb`) into `dst`.
-pub fn pack_b(dst: &mut [f32], b: &[f32], k: usize, n: usize, ldb: usize, nr: usize) {
+pub fn pack_b<T: Copy + Default>(dst: &mut [T], b: &[T], k: usize, n: usize, ldb: usize, nr: usize) {
     for p in 0..n.div_ceil(nr) {
         let panel = &mut dst[p * k * nr..(p + 1) * k * nr];
         let cols = nr.min(n - p * nr);
         for kk in 0..k {
             let row = &mut panel[kk * nr..(kk + 1) * nr];
             row[..cols].copy_from_slice(&b[kk * ldb + p * nr..kk * ldb + p * nr + cols]);
-            row[cols..].fill(0.0);
+            row[cols..].fill(T::default());
         }
     }
 }
 
 /// Pack `Bᵀ` given row-major `w[n × k]` (stride `ldw`), e.g. a PyTorch `Linear` weight for
 /// `y = x wᵀ`, or keys for `q kᵀ`.
-pub fn pack_b_transposed(dst: &mut [f32], w: &[f32], k: usize, n: usize, ldw: usize, nr: usize) {
+pub fn pack_b_transposed<T: Copy + Default>(dst: &mut [T], w: &[T], k: usize, n: usize, ldw: usize, nr: usize) {
     for p in 0..n.div_ceil(nr) {
         let panel = &mut dst[p * k * nr..(p + 1) * k * nr];
         let cols = nr.min(n - p * nr);
         for kk in 0..k {
             let row = &mut panel[kk * nr..(kk + 1) * nr];
             for (j, v) in row.iter_mut().enumerate() {
-                *v = if j < cols { w[(p * nr + j) * ldw + kk] } else { 0.0 };
+                *v = if j < cols { w[(p * nr + j) * ldw + kk] } else { T::default() };
             }
         }
     }
 }
 
 impl Gemm {
-    /// `c[m × n] (+)= a[m × k] · b`, `b` packed with this kernel's `nr`. Single-threaded: the
-    /// callers split rows across threads, so results do not depend on the thread count.
+    /// `c[m × n] (+)= a[m × k] · b`, `b` packed with this kernel's `nr` (f32 or half).
+    /// Single-threaded: the callers split rows across threads, so results do not depend on
+    /// the thread count.
     #[allow(clippy::too_many_arguments)]
-    pub fn run(&self, m: usize, a: &[f32], lda: usize, b: Panels, c: &mut [f32], ldc: usize, acc: bool) {
+    pub fn run<B: Elem>(&self, m: usize, a: &[f32], lda: usize, b: Panels<B>, c: &mut [f32], ldc: usize, acc: bool) {
         let (k, n, nr) = (b.k, b.n, self.nr);
         assert_eq!(b.nr, nr, "panels packed for another kernel");
         if m == 0 || n == 0 {
@@ -120,7 +124,8 @@ impl Gemm {
                         // SAFETY: the asserts above bound every row, column and panel read
                         // and written; the kernel matches the CPU (chosen by `Isa::detect`).
                         unsafe {
-                            (self.kernel)(
+                            B::micro(
+                                self,
                                 kc,
                                 a.as_ptr().add(r * lda + k0),
                                 lda,

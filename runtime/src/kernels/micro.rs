@@ -5,33 +5,61 @@
 
 /// `(k, a, lda, panel, c, ldc, rows, cols, accumulate)`.
 pub type MicroFn = unsafe fn(usize, *const f32, usize, *const f32, *mut f32, usize, usize, usize, bool);
+/// The same on a panel stored as half (widened to f32 as it is loaded; f32 accumulation).
+pub type MicroFnH = unsafe fn(usize, *const f32, usize, *const f16, *mut f32, usize, usize, usize, bool);
+
+use half::f16;
+
+/// Entry points of one ISA's tile: `kernel`/`kernel_k` on f32 panels, `kernel_h`/`kernel_hk`
+/// on half panels (`_k`: the depth fixed to `K` at compile time; `k` must equal it).
+macro_rules! entry_points {
+    ($dispatch:ident) => {
+        /// # Safety
+        /// `a` holds `rows` rows of `k` values at stride `lda`, `p` holds `k * NR` values,
+        /// `c` holds `rows` rows of `cols` values at stride `ldc`, and the CPU runs this ISA.
+        pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            $dispatch::<0, false>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel`].
+        pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            debug_assert!(K == 0 || k == K);
+            $dispatch::<K, false>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel`], `p` holding half values.
+        pub unsafe fn kernel_h(k: usize, a: *const f32, lda: usize, p: *const super::f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            $dispatch::<0, true>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel_h`].
+        pub unsafe fn kernel_hk<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const super::f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            debug_assert!(K == 0 || k == K);
+            $dispatch::<K, true>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+        }
+    };
+}
 
 /// Scalar tile: NR = 16, MR = 4.
 pub mod scalar {
     pub const MR: usize = 4;
     pub const NR: usize = 16;
 
-    /// # Safety
-    /// `a` holds `rows` rows of `k` values at stride `lda`, `p` holds `k * NR` values, and
-    /// `c` holds `rows` rows of `cols` values at stride `ldc`.
-    pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-        kernel_k::<0>(k, a, lda, p, c, ldc, rows, cols, acc)
-    }
+    entry_points!(dispatch);
 
-    /// [`kernel`] with the depth fixed to `K` (`k` must equal it).
-    ///
-    /// # Safety
-    /// As [`kernel`].
-    pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-        debug_assert!(K == 0 || k == K);
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn dispatch<const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         let k = if K > 0 { K } else { k };
         let mut t = [[0f32; NR]; MR];
         for kk in 0..k {
-            let b = p.add(kk * NR);
+            let mut b = [0f32; NR];
+            for (j, v) in b.iter_mut().enumerate() {
+                *v = if H { (*(p as *const super::f16).add(kk * NR + j)).to_f32_const() } else { *(p as *const f32).add(kk * NR + j) };
+            }
             for (r, row) in t.iter_mut().enumerate().take(rows) {
                 let av = *a.add(r * lda + kk);
                 for (j, v) in row.iter_mut().enumerate() {
-                    *v += av * *b.add(j);
+                    *v += av * b[j];
                 }
             }
         }
@@ -51,14 +79,21 @@ pub mod avx2 {
     pub const MR: usize = 6;
     pub const NR: usize = 16;
 
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn tile<const R: usize, const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
-        // K > 0 fixes the depth at compile time (the generated, specialised kernels).
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const R: usize, const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+        // K > 0 fixes the depth at compile time (the generated, specialised kernels); H:
+        // the panel holds half values, widened as they are loaded.
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm256_setzero_ps(); 2]; R];
         for kk in 0..k {
-            let b0 = _mm256_loadu_ps(p.add(kk * NR));
-            let b1 = _mm256_loadu_ps(p.add(kk * NR + 8));
+            let (b0, b1) = if H {
+                let h = p as *const u16;
+                (_mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR) as *const __m128i)), _mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR + 8) as *const __m128i)))
+            } else {
+                let f = p as *const f32;
+                (_mm256_loadu_ps(f.add(kk * NR)), _mm256_loadu_ps(f.add(kk * NR + 8)))
+            };
             for (r, row) in t.iter_mut().enumerate() {
                 let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
                 row[0] = _mm256_fmadd_ps(av, b0, row[0]);
@@ -86,25 +121,17 @@ pub mod avx2 {
         }
     }
 
-    /// # Safety
-    /// As [`super::scalar::kernel`]; the CPU has AVX2 and FMA.
-    pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-        kernel_k::<0>(k, a, lda, p, c, ldc, rows, cols, acc)
-    }
+    entry_points!(dispatch);
 
-    /// [`kernel`] with the depth fixed to `K` (`k` must equal it).
-    ///
-    /// # Safety
-    /// As [`kernel`].
-    pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-        debug_assert!(K == 0 || k == K);
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn dispatch<const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         match rows {
-            6 => tile::<6, K>(k, a, lda, p, c, ldc, cols, acc),
-            5 => tile::<5, K>(k, a, lda, p, c, ldc, cols, acc),
-            4 => tile::<4, K>(k, a, lda, p, c, ldc, cols, acc),
-            3 => tile::<3, K>(k, a, lda, p, c, ldc, cols, acc),
-            2 => tile::<2, K>(k, a, lda, p, c, ldc, cols, acc),
-            1 => tile::<1, K>(k, a, lda, p, c, ldc, cols, acc),
+            6 => tile::<6, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            5 => tile::<5, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            4 => tile::<4, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            3 => tile::<3, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            2 => tile::<2, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            1 => tile::<1, K, H>(k, a, lda, p, c, ldc, cols, acc),
             _ => {}
         }
     }
@@ -118,13 +145,20 @@ pub mod avx512 {
     pub const NR: usize = 32;
 
     #[target_feature(enable = "avx512f")]
-    unsafe fn tile<const R: usize, const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
-        // K > 0 fixes the depth at compile time (the generated, specialised kernels).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const R: usize, const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+        // K > 0 fixes the depth at compile time (the generated, specialised kernels); H:
+        // the panel holds half values, widened as they are loaded.
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm512_setzero_ps(); 2]; R];
         for kk in 0..k {
-            let b0 = _mm512_loadu_ps(p.add(kk * NR));
-            let b1 = _mm512_loadu_ps(p.add(kk * NR + 16));
+            let (b0, b1) = if H {
+                let h = p as *const u16;
+                (_mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR) as *const __m256i)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR + 16) as *const __m256i)))
+            } else {
+                let f = p as *const f32;
+                (_mm512_loadu_ps(f.add(kk * NR)), _mm512_loadu_ps(f.add(kk * NR + 16)))
+            };
             for (r, row) in t.iter_mut().enumerate() {
                 let av = _mm512_set1_ps(*a.add(r * lda + kk));
                 row[0] = _mm512_fmadd_ps(av, b0, row[0]);
@@ -145,27 +179,19 @@ pub mod avx512 {
         }
     }
 
-    /// # Safety
-    /// As [`super::scalar::kernel`]; the CPU has AVX-512F.
-    pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-        kernel_k::<0>(k, a, lda, p, c, ldc, rows, cols, acc)
-    }
+    entry_points!(dispatch);
 
-    /// [`kernel`] with the depth fixed to `K` (`k` must equal it).
-    ///
-    /// # Safety
-    /// As [`kernel`].
-    pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-        debug_assert!(K == 0 || k == K);
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn dispatch<const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         match rows {
-            8 => tile::<8, K>(k, a, lda, p, c, ldc, cols, acc),
-            7 => tile::<7, K>(k, a, lda, p, c, ldc, cols, acc),
-            6 => tile::<6, K>(k, a, lda, p, c, ldc, cols, acc),
-            5 => tile::<5, K>(k, a, lda, p, c, ldc, cols, acc),
-            4 => tile::<4, K>(k, a, lda, p, c, ldc, cols, acc),
-            3 => tile::<3, K>(k, a, lda, p, c, ldc, cols, acc),
-            2 => tile::<2, K>(k, a, lda, p, c, ldc, cols, acc),
-            1 => tile::<1, K>(k, a, lda, p, c, ldc, cols, acc),
+            8 => tile::<8, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            7 => tile::<7, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            6 => tile::<6, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            5 => tile::<5, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            4 => tile::<4, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            3 => tile::<3, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            2 => tile::<2, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            1 => tile::<1, K, H>(k, a, lda, p, c, ldc, cols, acc),
             _ => {}
         }
     }

@@ -2,12 +2,14 @@
 //! AVX-512 paths; the instruction set is chosen once, when an engine is built, as a table
 //! of function pointers ([`Kernels`]), never in the hot path. Names say op, dtype and ISA.
 
+pub mod elem;
 pub mod elementwise;
 pub mod gemm;
 pub mod micro;
 pub mod peak;
 pub mod winograd;
 
+pub use elem::{f16, Elem};
 pub use gemm::{pack_b, pack_b_transposed, packed_len, Gemm, Panels};
 
 /// An instruction set the kernels are compiled for.
@@ -29,10 +31,11 @@ impl Isa {
         let mut v = vec![Isa::Scalar];
         #[cfg(target_arch = "x86_64")]
         {
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // F16C: the half variant's conversions (every AVX2 CPU has it).
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
                 v.push(Isa::Avx2);
             }
-            if is_x86_feature_detected!("avx512f") {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
                 v.push(Isa::Avx512);
             }
         }
@@ -56,35 +59,47 @@ impl Isa {
         Some(match self {
             Isa::Scalar => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel },
+                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h },
+                h2f: elem::h2f__scalar,
+                f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
                 row_max: e::row_max_f32__scalar,
                 gelu: e::gelu_f32__scalar,
                 layer_norm: e::layer_norm_f32__scalar,
-                wino_input: winograd::wino_input_f32__scalar,
-                wino_output: winograd::wino_output_f32__scalar,
+                wino_input: winograd::wino_input__scalar::<f32>,
+                wino_output: winograd::wino_output__scalar::<f32>,
+                wino_input_h: winograd::wino_input__scalar::<f16>,
+                wino_output_h: winograd::wino_output__scalar::<f16>,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel },
+                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h },
+                h2f: elem::h2f__avx2,
+                f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
                 row_max: e::row_max_f32__avx2,
                 gelu: e::gelu_f32__avx2,
                 layer_norm: e::layer_norm_f32__avx2,
-                wino_input: winograd::wino_input_f32__avx2,
-                wino_output: winograd::wino_output_f32__avx2,
+                wino_input: winograd::wino_input__avx2::<f32>,
+                wino_output: winograd::wino_output__avx2::<f32>,
+                wino_input_h: winograd::wino_input__avx2::<f16>,
+                wino_output_h: winograd::wino_output__avx2::<f16>,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel },
+                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h },
+                h2f: elem::h2f__avx512,
+                f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
                 row_max: e::row_max_f32__avx512,
                 gelu: e::gelu_f32__avx512,
                 layer_norm: e::layer_norm_f32__avx512,
-                wino_input: winograd::wino_input_f32__avx512,
-                wino_output: winograd::wino_output_f32__avx512,
+                wino_input: winograd::wino_input__avx512::<f32>,
+                wino_output: winograd::wino_output__avx512::<f32>,
+                wino_input_h: winograd::wino_input__avx512::<f16>,
+                wino_output_h: winograd::wino_output__avx512::<f16>,
             },
             #[cfg(not(target_arch = "x86_64"))]
             _ => return None,
@@ -105,7 +120,13 @@ pub struct Kernels {
     pub gelu: fn(&mut [f32]),
     /// LayerNorm of one vector in place: `(x - mean) / sqrt(var + eps) * w + b`.
     pub layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
+    /// Half ↔ f32 slice conversions (round to nearest even), the half variant's loads and
+    /// stores.
+    pub h2f: elem::H2F,
+    pub f2h: elem::F2H,
     /// Winograd F(2×2, 3×3) input and output transforms of a block of tiles.
-    pub wino_input: winograd::InputFn,
-    pub wino_output: winograd::OutputFn,
+    pub wino_input: winograd::InputFn<f32>,
+    pub wino_output: winograd::OutputFn<f32>,
+    pub wino_input_h: winograd::InputFn<f16>,
+    pub wino_output_h: winograd::OutputFn<f16>,
 }

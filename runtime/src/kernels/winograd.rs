@@ -3,6 +3,8 @@
 //! every ISA gives the scalar path's bits.
 #![allow(non_snake_case)]
 
+use super::elem::Elem;
+use super::Kernels;
 use crate::engine::threads::SyncPtr;
 
 /// Tiles per task (rows of each of the 16 GEMMs).
@@ -59,23 +61,37 @@ fn output_tile(m: &[Lanes; 16]) -> [Lanes; 4] {
     ]
 }
 
-/// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[16][TILES][cin]`.
+/// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[16][TILES][cin]`;
+/// half inputs are widened into `rows` (`16 × cin`) first.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn input_block(x: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], v: &mut [f32]) {
+fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
+    let xf = X::as_f32(x);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
-        let mut d: [&[f32]; 16] = [zeros; 16];
+        let mut off: [Option<usize>; 16] = [None; 16];
         for r in 0..4 {
             let iy = (2 * ty + r) as isize - 1;
             for c in 0..4 {
                 let ix = (2 * tx + c) as isize - 1;
                 if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
-                    let o = (iy as usize * w + ix as usize) * cin;
-                    d[r * 4 + c] = &x[o..o + cin];
+                    off[r * 4 + c] = Some((iy as usize * w + ix as usize) * cin);
                 }
             }
         }
+        if xf.is_none() {
+            for (pos, o) in off.iter().enumerate() {
+                if let Some(o) = *o {
+                    X::load(k, &x[o..o + cin], &mut rows[pos * cin..(pos + 1) * cin]);
+                }
+            }
+        }
+        let rows: &[f32] = rows;
+        let d: [&[f32]; 16] = std::array::from_fn(|pos| match (off[pos], xf) {
+            (None, _) => zeros,
+            (Some(o), Some(xf)) => &xf[o..o + cin],
+            (Some(_), None) => &rows[pos * cin..(pos + 1) * cin],
+        });
         let mut c0 = 0;
         while c0 < cin {
             let n = LANES.min(cin - c0);
@@ -93,13 +109,15 @@ fn input_block(x: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, 
     }
 }
 
-/// Output transform of `m[16][TILES][cout]` for tiles `t0..t1`, plus bias, residual, ReLU.
+/// Output transform of `m[16][TILES][cout]` for tiles `t0..t1`, plus bias, residual, ReLU;
+/// each 2×2 tile goes through `buf` (`5 × cout`) and is stored pixel by pixel.
 ///
 /// # Safety
 /// `y` points at the `[h·w × cout]` output and no other thread writes these tiles' pixels.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn output_block(m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[f32]>, relu: bool, y: SyncPtr) {
+unsafe fn output_block<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+    let (tile, res) = buf.split_at_mut(4 * cout);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
         let mut c0 = 0;
@@ -112,67 +130,71 @@ unsafe fn output_block(m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t
             }
             let out = output_tile(&g);
             for (q, o) in out.iter().enumerate() {
-                let px = (2 * ty + q / 2) * w + 2 * tx + q % 2;
-                let mut vals = *o;
-                for l in 0..n {
-                    vals[l] += bias[c0 + l];
-                }
-                if let Some(res) = residual {
-                    for l in 0..n {
-                        vals[l] += res[px * cout + c0 + l];
-                    }
-                }
-                if relu {
-                    for v in vals.iter_mut() {
-                        *v = v.max(0.0);
-                    }
-                }
-                y.slice(px * cout + c0, n).copy_from_slice(&vals[..n]);
+                tile[q * cout + c0..q * cout + c0 + n].copy_from_slice(&o[..n]);
             }
             c0 += n;
+        }
+        for q in 0..4 {
+            let px = (2 * ty + q / 2) * w + 2 * tx + q % 2;
+            let vals = &mut tile[q * cout..(q + 1) * cout];
+            for (v, b) in vals.iter_mut().zip(bias) {
+                *v += b;
+            }
+            if let Some(r) = residual {
+                let r = super::elem::read(k, &r[px * cout..(px + 1) * cout], res);
+                for (v, b) in vals.iter_mut().zip(r) {
+                    *v += b;
+                }
+            }
+            if relu {
+                for v in vals.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+            Y::store(k, vals, y.slice(px * cout, cout));
         }
     }
 }
 
-pub type InputFn = fn(&[f32], usize, usize, usize, usize, usize, usize, &[f32], &mut [f32]);
-pub type OutputFn = unsafe fn(&[f32], usize, usize, usize, usize, usize, &[f32], Option<&[f32]>, bool, SyncPtr);
+pub type InputFn<X> = fn(&Kernels, &[X], usize, usize, usize, usize, usize, usize, &[f32], &mut [f32], &mut [f32]);
+pub type OutputFn<Y> = unsafe fn(&Kernels, &[f32], usize, usize, usize, usize, usize, &[f32], Option<&[Y]>, bool, SyncPtr<Y>, &mut [f32]);
 
 macro_rules! wino_isa {
     ($input:ident, $output:ident, $feat:literal) => {
         #[allow(clippy::too_many_arguments)]
-        pub(crate) fn $input(x: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], v: &mut [f32]) {
+        pub(crate) fn $input<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
             #[target_feature(enable = $feat)]
             #[allow(clippy::too_many_arguments)]
-            unsafe fn inner(x: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], v: &mut [f32]) {
-                input_block(x, h, w, cin, tw, t0, t1, zeros, v)
+            unsafe fn inner<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
+                input_block(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
             }
             // SAFETY: only reachable through `Isa::kernels`, which checks the CPU.
-            unsafe { inner(x, h, w, cin, tw, t0, t1, zeros, v) }
+            unsafe { inner(k, x, h, w, cin, tw, t0, t1, zeros, rows, v) }
         }
 
         /// # Safety
         /// As `output_block`.
         #[target_feature(enable = $feat)]
         #[allow(clippy::too_many_arguments)]
-        pub(crate) unsafe fn $output(m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[f32]>, relu: bool, y: SyncPtr) {
-            output_block(m, cout, w, tw, t0, t1, bias, residual, relu, y)
+        pub(crate) unsafe fn $output<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+            output_block(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
         }
     };
 }
 
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn wino_input_f32__scalar(x: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], v: &mut [f32]) {
-    input_block(x, h, w, cin, tw, t0, t1, zeros, v)
+pub(crate) fn wino_input__scalar<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
+    input_block(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
 }
 
 /// # Safety
 /// As `output_block`.
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn wino_output_f32__scalar(m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[f32]>, relu: bool, y: SyncPtr) {
-    output_block(m, cout, w, tw, t0, t1, bias, residual, relu, y)
+pub(crate) unsafe fn wino_output__scalar<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+    output_block(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
 }
 
 #[cfg(target_arch = "x86_64")]
-wino_isa!(wino_input_f32__avx2, wino_output_f32__avx2, "avx2,fma");
+wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma");
 #[cfg(target_arch = "x86_64")]
-wino_isa!(wino_input_f32__avx512, wino_output_f32__avx512, "avx512f");
+wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f");

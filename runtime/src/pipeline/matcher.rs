@@ -10,6 +10,7 @@ use sam_spec::Spec;
 
 use super::preprocess::{prepare, ImageError, Prepared};
 use crate::engine::{BatchMatches, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
+use crate::kernels::Elem;
 use crate::weights::{SplitMix, Weights, WeightsError};
 
 #[derive(Debug, thiserror::Error)]
@@ -74,34 +75,35 @@ pub fn default_model() -> Option<(Spec, &'static [u8])> {
     Some((Spec::shipped(name).ok()?, bytes))
 }
 
-pub struct Matcher {
-    engine: Engine,
+/// A matcher on an engine storing `E` (`f32`, or `f16` for the half variant).
+pub struct Matcher<E: Elem = f32> {
+    engine: Engine<E>,
     opts: MatchOptions,
-    ws: Workspace,
-    src: EncodedImage,
-    tgt: EncodedImage,
+    ws: Workspace<E>,
+    src: EncodedImage<E>,
+    tgt: EncodedImage<E>,
     out: BatchMatches,
 }
 
-impl Matcher {
-    pub fn new(spec: &Spec, weights: &Weights, opts: MatchOptions) -> Result<Matcher, MatchError> {
+impl<E: Elem> Matcher<E> {
+    pub fn new(spec: &Spec, weights: &Weights, opts: MatchOptions) -> Result<Matcher<E>, MatchError> {
         let engine = Engine::new(spec, weights, &opts.engine)?;
         let ws = engine.workspace();
         Ok(Matcher { engine, opts, ws, src: EncodedImage::default(), tgt: EncodedImage::default(), out: BatchMatches::default() })
     }
 
     /// From safetensors bytes (a file's contents or `include_bytes!`).
-    pub fn from_bytes(spec: &Spec, bytes: &[u8], opts: MatchOptions) -> Result<Matcher, MatchError> {
+    pub fn from_bytes(spec: &Spec, bytes: &[u8], opts: MatchOptions) -> Result<Matcher<E>, MatchError> {
         Matcher::new(spec, &Weights::from_bytes(spec, bytes)?, opts)
     }
 
     /// The shipped default model compiled into the binary.
-    pub fn embedded(opts: MatchOptions) -> Result<Matcher, MatchError> {
+    pub fn embedded(opts: MatchOptions) -> Result<Matcher<E>, MatchError> {
         let (spec, bytes) = default_model().ok_or(MatchError::NoDefaultModel)?;
         Matcher::from_bytes(&spec, bytes, opts)
     }
 
-    pub fn engine(&self) -> &Engine {
+    pub fn engine(&self) -> &Engine<E> {
         &self.engine
     }
 

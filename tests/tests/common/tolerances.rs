@@ -21,3 +21,8 @@ pub const EXP_REL: f64 = 5e-7;
 
 /// GELU (tanh form) vs f64, absolute over 1 + |y|, same sweep / 8. Worst observed: 3.1e-7.
 pub const GELU_ABS: f64 = 2e-6;
+
+/// f16 engine vs f32 engine (sam-tiny, random weights, 192-pixel crops): map values; an
+/// argmax or refined match may differ only where the f32 scores' top two are closer.
+/// Worst observed: 3.2e-3 (AVX2/AVX-512), 2.9e-3 (scalar); 253/256 argmax agree.
+pub const F16_MAP_ABS: f32 = 1e-2;
