@@ -272,8 +272,9 @@ impl<E: Elem> Engine<E> {
             widest = cnn.taps.iter().fold(widest, |m, &(c, _)| m.max(c));
         }
         let lin = self.model.widest_linear();
-        // Linear staging, the output cross-attention's fused tail, FPN adds, refinement.
-        let stage = ROWS * lin + 2 * ROWS * d + 2 * widest.max(self.spec.refinement.fpn_channels);
+        // Linear staging and the output cross-attention's fused tail; or FPN adds;
+        // or the refinement's two descriptors.
+        let stage = (ROWS * lin + 2 * ROWS * d).max(2 * ops::UP_PIX * self.spec.refinement.fpn_channels.max(widest));
         Workspace {
             img: vec![],
             cnn: Default::default(),

@@ -7,7 +7,7 @@
 
 use super::pack::{Conv, Linear, NormW, SLinear};
 use super::threads::{PerThread, SyncPtr, Threads};
-use crate::kernels::elem::{read, Elem};
+use crate::kernels::elem::{read, view_as, Elem};
 use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Gemm, Kernels, Panels};
 
 /// Per-thread f32 staging for the ops that read or write half buffers.
@@ -334,66 +334,71 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
         let yt = unsafe { yp.slice(p0 * cout, n * cout) };
         let buf = unsafe { scratch.get(slot) };
         let (patches, rest) = buf.split_at_mut(PIX * k);
-        let (tile, resrow) = rest.split_at_mut(PIX * cout);
+        let (gathered, rest) = rest.split_at_mut(PIX * k);
+        let (tile, resbuf) = rest.split_at_mut(PIX * cout);
         let a: &[f32] = match (direct, X::as_f32(x)) {
             (true, Some(xf)) => &xf[p0 * cin..p1 * cin],
             _ => {
+                // Gather in the storage type, then widen the block in one call.
+                let g: &mut [X] = if X::IS_F32 { view_as(patches, n * k) } else { view_as(gathered, n * k) };
                 for (i, p) in (p0..p1).enumerate() {
                     let (oy, ox) = (p / wo, p % wo);
-                    let row = &mut patches[i * k..(i + 1) * k];
+                    let row = &mut g[i * k..(i + 1) * k];
                     for ky in 0..ks {
                         let iy = (oy * c.stride + ky) as isize - pad as isize;
                         for kx in 0..ks {
                             let ix = (ox * c.stride + kx) as isize - pad as isize;
                             let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
                             if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
-                                dst.fill(0.0);
+                                dst.fill(X::default());
                             } else {
                                 let s = (iy as usize * w + ix as usize) * cin;
-                                X::load(kern, &x[s..s + cin], dst);
+                                dst.copy_from_slice(&x[s..s + cin]);
                             }
                         }
                     }
                 }
+                if !X::IS_F32 {
+                    X::load(kern, &view_as::<X>(gathered, n * k)[..], &mut patches[..n * k]);
+                }
                 &patches[..n * k]
             }
         };
-        let epilogue = |i: usize, row: &mut [f32], resrow: &mut [f32]| {
-            for (v, b) in row.iter_mut().zip(&c.lin.bias) {
-                *v += b;
-            }
-            if let Some(r) = residual {
-                let r = read(kern, &r[(p0 + i) * cout..(p0 + i + 1) * cout], resrow);
-                for (v, b) in row.iter_mut().zip(r) {
+        let res = residual.map(|r| read(kern, &r[p0 * cout..p1 * cout], resbuf));
+        let epilogue = |out: &mut [f32]| {
+            for (i, row) in out.chunks_exact_mut(cout).enumerate() {
+                for (v, b) in row.iter_mut().zip(&c.lin.bias) {
                     *v += b;
                 }
-            }
-            if relu {
-                row.iter_mut().for_each(|v| *v = v.max(0.0));
+                if let Some(r) = res {
+                    for (v, b) in row.iter_mut().zip(&r[i * cout..(i + 1) * cout]) {
+                        *v += b;
+                    }
+                }
+                if relu {
+                    row.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
             }
         };
         match Y::as_f32_mut(yt) {
             Some(yf) => {
                 kern.gemm.run(n, a, k, c.lin.panels(), yf, cout, false);
-                for (i, row) in yf.chunks_exact_mut(cout).enumerate() {
-                    epilogue(i, row, resrow);
-                }
+                epilogue(yf);
             }
             None => {
                 let tile = &mut tile[..n * cout];
                 kern.gemm.run(n, a, k, c.lin.panels(), tile, cout, false);
-                for (i, row) in tile.chunks_exact_mut(cout).enumerate() {
-                    epilogue(i, row, resrow);
-                    Y::store(kern, row, &mut yt[i * cout..(i + 1) * cout]);
-                }
+                epilogue(tile);
+                Y::store(kern, tile, yt);
             }
         }
     });
 }
 
-/// Scratch floats a convolution task needs: patches, an output tile, a residual row.
+/// Scratch floats a convolution task needs: patches (widened and gathered), an output
+/// tile and the residual block.
 pub fn conv_scratch<W: Elem>(c: &Conv<W>) -> usize {
-    (PIX * (c.lin.k + c.cout) + c.cout).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
+    (PIX * (2 * c.lin.k + 2 * c.cout)).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
 }
 
 /// Best column (first on ties) and its score per row of `q[lq × d] · Hᵀ`, `H` packed
@@ -446,8 +451,11 @@ pub fn correlate_argmax<P: Elem>(
     });
 }
 
-/// `dst[H·W × c] += nearest-upsampled src[(H/s)·(W/s) × c]`; `stage` holds `2c` floats a
-/// thread.
+/// Pixels per chunk of [`add_upsampled`]'s half path.
+pub const UP_PIX: usize = 64;
+
+/// `dst[H·W × c] += nearest-upsampled src[(H/s)·(W/s) × c]`; `stage` holds
+/// `2 · UP_PIX · c` floats a thread (half buffers are widened a chunk of pixels at a time).
 #[allow(clippy::too_many_arguments)]
 pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, stage: &Stage) {
     let dp = SyncPtr::new(dst);
@@ -455,18 +463,29 @@ pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: us
     th.run(h, &|y, slot| {
         // SAFETY: task y owns row y, and its slot's staging.
         let row = unsafe { dp.slice(y * w * c, w * c) };
-        let buf = unsafe { stage.get(slot) };
-        let (a, b) = buf.split_at_mut(c);
-        let srow = &src[(y / s) * ws * c..];
-        for x in 0..w {
-            let (o, i) = (&mut row[x * c..(x + 1) * c], &srow[(x / s) * c..(x / s + 1) * c]);
-            let i = read(kern, i, b);
-            match E::as_f32_mut(o) {
-                Some(of) => of.iter_mut().zip(i).for_each(|(a, b)| *a += b),
-                None => {
-                    E::load(kern, o, a);
-                    a.iter_mut().zip(i).for_each(|(a, b)| *a += b);
-                    E::store(kern, a, o);
+        let srow = &src[(y / s) * ws * c..(y / s + 1) * ws * c];
+        match (E::as_f32_mut(row), E::as_f32(srow)) {
+            (Some(row), Some(srow)) => {
+                for x in 0..w {
+                    let (o, i) = (&mut row[x * c..(x + 1) * c], &srow[(x / s) * c..(x / s + 1) * c]);
+                    o.iter_mut().zip(i).for_each(|(a, b)| *a += b);
+                }
+            }
+            _ => {
+                let buf = unsafe { stage.get(slot) };
+                let (a, b) = buf.split_at_mut(UP_PIX * c);
+                for x0 in (0..w).step_by(UP_PIX) {
+                    let x1 = (x0 + UP_PIX).min(w);
+                    let (s0, s1) = (x0 / s, (x1 - 1) / s + 1);
+                    let (a, b) = (&mut a[..(x1 - x0) * c], &mut b[..(s1 - s0) * c]);
+                    E::load(kern, &row[x0 * c..x1 * c], a);
+                    E::load(kern, &srow[s0 * c..s1 * c], b);
+                    for x in x0..x1 {
+                        let si = x / s - s0;
+                        let (o, i) = (&mut a[(x - x0) * c..(x - x0 + 1) * c], &b[si * c..(si + 1) * c]);
+                        o.iter_mut().zip(i).for_each(|(a, b)| *a += b);
+                    }
+                    E::store(kern, a, &mut row[x0 * c..x1 * c]);
                 }
             }
         }

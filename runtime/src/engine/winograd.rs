@@ -58,7 +58,7 @@ impl<W: Elem> Winograd<W> {
     /// Scratch floats per task: transformed inputs and products, widened input rows, one
     /// output tile and a residual row.
     pub fn scratch(&self) -> usize {
-        16 * TILES * (self.cin + self.cout) + 16 * self.cin + 5 * self.cout
+        16 * TILES * (self.cin + self.cout) + 32 * self.cin + 6 * self.cout
     }
 
     /// `y = act(conv(x) + bias (+ residual))`, NHWC, `h` and `w` even.
@@ -88,7 +88,7 @@ impl<W: Elem> Winograd<W> {
             let buf = unsafe { scratch.get(slot) };
             let (v, rest) = buf.split_at_mut(16 * TILES * cin);
             let (m, rest) = rest.split_at_mut(16 * TILES * cout);
-            let (rows, obuf) = rest.split_at_mut(16 * cin);
+            let (rows, obuf) = rest.split_at_mut(32 * cin);
             (X::wino_input(kern))(kern, x, h, w, cin, tw, t0, t1, zeros, rows, v);
             for xi in 0..16 {
                 let panels = Panels::new(&self.packed[xi * self.plen..(xi + 1) * self.plen], cin, cout, self.nr);

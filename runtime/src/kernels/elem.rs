@@ -32,6 +32,8 @@ pub trait Elem: Copy + Default + Send + Sync + PartialEq + std::fmt::Debug + 'st
     /// As [`super::micro::scalar::kernel`].
     #[allow(clippy::too_many_arguments)]
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const Self, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool);
+    /// `dst = src` widened, for the GEMM (its own converter).
+    fn widen(g: &Gemm, src: &[Self], dst: &mut [f32]);
     /// The Winograd transforms reading / writing this type.
     fn wino_input(k: &Kernels) -> InputFn<Self>;
     fn wino_output(k: &Kernels) -> OutputFn<Self>;
@@ -69,6 +71,10 @@ impl Elem for f32 {
     #[inline(always)]
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         (g.kernel)(k, a, lda, p, c, ldc, rows, cols, acc)
+    }
+    #[inline(always)]
+    fn widen(_: &Gemm, src: &[f32], dst: &mut [f32]) {
+        dst.copy_from_slice(src)
     }
     fn wino_input(k: &Kernels) -> InputFn<f32> {
         k.wino_input
@@ -110,6 +116,10 @@ impl Elem for f16 {
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         (g.kernel_h)(k, a, lda, p, c, ldc, rows, cols, acc)
     }
+    #[inline(always)]
+    fn widen(g: &Gemm, src: &[f16], dst: &mut [f32]) {
+        (g.h2f)(src, dst)
+    }
     fn wino_input(k: &Kernels) -> InputFn<f16> {
         k.wino_input_h
     }
@@ -132,6 +142,15 @@ pub fn read<'a, E: Elem>(k: &Kernels, src: &'a [E], buf: &'a mut [f32]) -> &'a [
             b
         }
     }
+}
+
+/// The front of an f32 scratch region viewed as `n` elements of `T`: scratch is sized in
+/// floats, and a half takes no more room or alignment than a float.
+#[inline(always)]
+pub fn view_as<T: Elem>(buf: &mut [f32], n: usize) -> &mut [T] {
+    assert!(std::mem::size_of::<T>() <= 4 && std::mem::align_of::<T>() <= 4 && n * std::mem::size_of::<T>() <= buf.len() * 4, "scratch too small");
+    // SAFETY: in bounds and aligned (asserted); f32 and f16 are plain data, any bits valid.
+    unsafe { std::slice::from_raw_parts_mut(buf.as_mut_ptr() as *mut T, n) }
 }
 
 pub type H2F = fn(&[f16], &mut [f32]);
@@ -184,7 +203,7 @@ mod simd {
         super::f2h__scalar(&src[i..n], &mut dst[i..n]);
     }
 
-    #[target_feature(enable = "avx512f,avx512bw")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn h2f_avx512(src: &[f16], dst: &mut [f32]) {
         let n = src.len().min(dst.len());
         let mut i = 0;
@@ -196,7 +215,7 @@ mod simd {
         }
     }
 
-    #[target_feature(enable = "avx512f,avx512bw")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn f2h_avx512(src: &[f32], dst: &mut [f16]) {
         let n = src.len().min(dst.len());
         let mut i = 0;

@@ -14,6 +14,8 @@ pub struct Gemm {
     pub kernel: MicroFn,
     /// The same tile on half panels.
     pub kernel_h: MicroFnH,
+    /// Half to f32 conversion (widening panels used by many row tiles).
+    pub h2f: super::elem::H2F,
 }
 
 impl std::fmt::Debug for Gemm {
@@ -110,32 +112,40 @@ impl Gemm {
             return;
         }
         let panels = n.div_ceil(nr);
+        assert!(nr <= WIDE_NR, "tile wider than the widening buffer");
         for m0 in (0..m).step_by(MC) {
             let m1 = (m0 + MC).min(m);
+            // Half panels feeding more than one row tile are widened once per block into a
+            // thread-local buffer, not once per tile in the microkernel: the conversions
+            // share ports with the FMAs.
+            let widen = !B::IS_F32 && m1 - m0 > self.mr;
             for k0 in (0..k).step_by(KC) {
                 let kc = KC.min(k - k0);
                 let accumulate = acc || k0 > 0;
                 for p in 0..panels {
                     let cols = nr.min(n - p * nr);
                     let panel = &b.data[p * b.stride + k0 * nr..];
+                    let wide = if widen {
+                        // SAFETY: this thread's buffer; Gemm::run never nests, so nothing
+                        // else holds it while this panel block is in use.
+                        let buf = unsafe { &mut *WIDE.with(|w| w.get()) };
+                        B::widen(self, &panel[..kc * nr], &mut buf[..kc * nr]);
+                        buf.as_ptr()
+                    } else {
+                        std::ptr::null()
+                    };
                     let mut r = m0;
                     while r < m1 {
                         let rows = self.mr.min(m1 - r);
                         // SAFETY: the asserts above bound every row, column and panel read
                         // and written; the kernel matches the CPU (chosen by `Isa::detect`).
                         unsafe {
-                            B::micro(
-                                self,
-                                kc,
-                                a.as_ptr().add(r * lda + k0),
-                                lda,
-                                panel.as_ptr(),
-                                c.as_mut_ptr().add(r * ldc + p * nr),
-                                ldc,
-                                rows,
-                                cols,
-                                accumulate,
-                            );
+                            let (ap, cp) = (a.as_ptr().add(r * lda + k0), c.as_mut_ptr().add(r * ldc + p * nr));
+                            if widen {
+                                (self.kernel)(kc, ap, lda, wide, cp, ldc, rows, cols, accumulate);
+                            } else {
+                                B::micro(self, kc, ap, lda, panel.as_ptr(), cp, ldc, rows, cols, accumulate);
+                            }
                         }
                         r += rows;
                     }
@@ -143,4 +153,12 @@ impl Gemm {
             }
         }
     }
+}
+
+/// Widest tile (AVX-512's NR) the widening buffer holds.
+const WIDE_NR: usize = 32;
+
+thread_local! {
+    /// One K block of one widened half panel (const-initialised: no allocation).
+    static WIDE: std::cell::UnsafeCell<[f32; KC * WIDE_NR]> = const { std::cell::UnsafeCell::new([0.0; KC * WIDE_NR]) };
 }

@@ -35,7 +35,7 @@ impl Isa {
             if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
                 v.push(Isa::Avx2);
             }
-            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl") {
                 v.push(Isa::Avx512);
             }
         }
@@ -59,7 +59,7 @@ impl Isa {
         Some(match self {
             Isa::Scalar => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h },
+                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, h2f: elem::h2f__scalar },
                 h2f: elem::h2f__scalar,
                 f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
@@ -74,7 +74,7 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h },
+                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, h2f: elem::h2f__avx2 },
                 h2f: elem::h2f__avx2,
                 f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
@@ -89,7 +89,7 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h },
+                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, h2f: elem::h2f__avx512 },
                 h2f: elem::h2f__avx512,
                 f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,

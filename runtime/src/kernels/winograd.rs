@@ -62,7 +62,7 @@ fn output_tile(m: &[Lanes; 16]) -> [Lanes; 4] {
 }
 
 /// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[16][TILES][cin]`;
-/// half inputs are widened into `rows` (`16 × cin`) first.
+/// half inputs are widened into `rows` (`32 × cin`: widened, then gathered) first.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
@@ -80,11 +80,17 @@ fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw
             }
         }
         if xf.is_none() {
+            // Gather the 16 positions in the storage type, widen them in one call.
+            let (wide, narrow) = rows.split_at_mut(16 * cin);
+            let g: &mut [X] = super::elem::view_as(narrow, 16 * cin);
             for (pos, o) in off.iter().enumerate() {
-                if let Some(o) = *o {
-                    X::load(k, &x[o..o + cin], &mut rows[pos * cin..(pos + 1) * cin]);
+                let dst = &mut g[pos * cin..(pos + 1) * cin];
+                match *o {
+                    Some(o) => dst.copy_from_slice(&x[o..o + cin]),
+                    None => dst.fill(X::default()),
                 }
             }
+            X::load(k, g, wide);
         }
         let rows: &[f32] = rows;
         let d: [&[f32]; 16] = std::array::from_fn(|pos| match (off[pos], xf) {
@@ -110,7 +116,7 @@ fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw
 }
 
 /// Output transform of `m[16][TILES][cout]` for tiles `t0..t1`, plus bias, residual, ReLU;
-/// each 2×2 tile goes through `buf` (`5 × cout`) and is stored pixel by pixel.
+/// each 2×2 tile goes through `buf` (`6 × cout`) and is stored row by row.
 ///
 /// # Safety
 /// `y` points at the `[h·w × cout]` output and no other thread writes these tiles' pixels.
@@ -134,15 +140,18 @@ unsafe fn output_block<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, t
             }
             c0 += n;
         }
-        for q in 0..4 {
-            let px = (2 * ty + q / 2) * w + 2 * tx + q % 2;
-            let vals = &mut tile[q * cout..(q + 1) * cout];
-            for (v, b) in vals.iter_mut().zip(bias) {
-                *v += b;
+        // Each row of the 2×2 tile is two neighbouring pixels: one read, one store.
+        for r in 0..2 {
+            let px = (2 * ty + r) * w + 2 * tx;
+            let vals = &mut tile[2 * r * cout..2 * (r + 1) * cout];
+            for px_vals in vals.chunks_exact_mut(cout) {
+                for (v, b) in px_vals.iter_mut().zip(bias) {
+                    *v += b;
+                }
             }
-            if let Some(r) = residual {
-                let r = super::elem::read(k, &r[px * cout..(px + 1) * cout], res);
-                for (v, b) in vals.iter_mut().zip(r) {
+            if let Some(rs) = residual {
+                let rs = super::elem::read(k, &rs[px * cout..(px + 2) * cout], res);
+                for (v, b) in vals.iter_mut().zip(rs) {
                     *v += b;
                 }
             }
@@ -151,7 +160,7 @@ unsafe fn output_block<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, t
                     *v = v.max(0.0);
                 }
             }
-            Y::store(k, vals, y.slice(px * cout, cout));
+            Y::store(k, vals, y.slice(px * cout, 2 * cout));
         }
     }
 }
