@@ -36,12 +36,18 @@ pub struct BenchReport {
     pub threads: usize,
     pub isa: String,
     pub queries: usize,
+    /// Queries per batch (the spec's L).
+    pub batch_queries: usize,
     pub gflop: f64,
-    /// Per stage of the engine: `cnns` (backbone and refinement CNN + FPN of both images),
+    /// Per stage of the engine: `backbone` and `refinement` (CNN + FPN; both images),
     /// `target` (target-only projections), `batches` (latent stack, correlation, windows
-    /// for every batch), `match_grid` (all of it).
+    /// for every batch), `batch` (the first, full, batch alone), `match_grid` (all of it).
     pub stages: Vec<(String, Stat)>,
+    /// One forward with a single batch of L queries (encodings, target, first batch).
+    pub forward_one: Stat,
     pub reference: Option<Stat>,
+    /// The reference's forward with a single batch.
+    pub reference_one: Option<Stat>,
     pub peak_gflops: f64,
     pub peak_rss_mb: f64,
     /// The engine's packed weights and its activations (workspace and both encoded
@@ -63,6 +69,11 @@ impl BenchReport {
         self.reference.as_ref().map(|r| r.median_ms / self.generated_ms())
     }
 
+    /// Reference / engine for one forward with a single batch of L queries.
+    pub fn ratio_one(&self) -> Option<f64> {
+        self.reference_one.as_ref().map(|r| r.median_ms / self.forward_one.median_ms)
+    }
+
     pub fn table(&self) -> String {
         let mut s = format!(
             "{} {}x{} {} ({} threads, {}), {} queries, {:.1} GFLOP per pair\n",
@@ -72,8 +83,13 @@ impl BenchReport {
         for (n, st) in &self.stages {
             s.push_str(&format!("{n:<14}{:>10.1}{:>10.1}{:>10.1}\n", st.median_ms, st.min_ms, st.p95_ms));
         }
+        let row = |s: &mut String, n: &str, r: &Stat| s.push_str(&format!("{n:<14}{:>10.1}{:>10.1}{:>10.1}\n", r.median_ms, r.min_ms, r.p95_ms));
+        row(&mut s, "forward 1 batch", &self.forward_one);
         if let Some(r) = &self.reference {
-            s.push_str(&format!("{:<14}{:>10.1}{:>10.1}{:>10.1}\n", "reference", r.median_ms, r.min_ms, r.p95_ms));
+            row(&mut s, "reference", r);
+        }
+        if let Some(r) = &self.reference_one {
+            row(&mut s, "ref 1 batch", r);
         }
         s.push_str(&format!(
             "engine {:.1} GFLOP/s = {:.0}% of the measured {:.0} GFLOP/s FMA peak; peak RSS {:.0} MB",
@@ -84,6 +100,9 @@ impl BenchReport {
         ));
         if let Some(r) = self.ratio() {
             s.push_str(&format!("; reference / engine = {r:.1}x"));
+        }
+        if let Some(r) = self.ratio_one() {
+            s.push_str(&format!(" ({r:.1}x for one batch of {} queries)", self.batch_queries));
         }
         s.push_str(&format!("\nengine memory: weights {:.1} MB, activations {:.1} MB\n", self.weights_mb, self.activations_mb));
         s
@@ -97,7 +116,7 @@ impl BenchReport {
             .collect();
         let opt = |v: Option<f64>| v.map_or("null".to_string(), |x| format!("{x:.3}"));
         format!(
-            "{{\"spec\": \"{}\", \"size\": [{}, {}], \"variant\": \"{}\", \"threads\": {}, \"isa\": \"{}\", \"queries\": {}, \"generated_ms\": {:.3}, \"reference_ms\": {}, \"ratio\": {}, \"gflops\": {:.3}, \"peak_gflops\": {:.3}, \"peak_rss_mb\": {:.1}, \"weights_mb\": {:.3}, \"activations_mb\": {:.3}, \"stages\": {{{}}}}}\n",
+            "{{\"spec\": \"{}\", \"size\": [{}, {}], \"variant\": \"{}\", \"threads\": {}, \"isa\": \"{}\", \"queries\": {}, \"generated_ms\": {:.3}, \"reference_ms\": {}, \"ratio\": {}, \"gflops\": {:.3}, \"peak_gflops\": {:.3}, \"peak_rss_mb\": {:.1}, \"weights_mb\": {:.3}, \"activations_mb\": {:.3}, \"forward_one_ms\": {:.3}, \"reference_one_ms\": {}, \"ratio_one\": {}, \"stages\": {{{}}}}}\n",
             self.spec,
             self.size[0],
             self.size[1],
@@ -113,6 +132,9 @@ impl BenchReport {
             self.peak_rss_mb,
             self.weights_mb,
             self.activations_mb,
+            self.forward_one.median_ms,
+            opt(self.reference_one.as_ref().map(|r| r.median_ms)),
+            opt(self.ratio_one()),
             stages.join(", ")
         )
     }
@@ -149,19 +171,32 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
     let mut ws = eng.workspace();
     let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
     let mut out = BatchMatches::default();
-    let mut engine_run = || -> Result<[f64; 4], String> {
+    // Stages: backbone (both images), refinement CNN + FPN (both), target projections,
+    // every batch, one full batch of L queries (the first), the whole match_grid.
+    let mut engine_run = || -> Result<[f64; 6], String> {
         let t0 = Instant::now();
-        eng.encode(&ps, &mut ws, &mut es).map_err(|e| e.to_string())?;
-        eng.encode(&pt, &mut ws, &mut et).map_err(|e| e.to_string())?;
+        eng.encode_backbone(&ps, &mut ws, &mut es).map_err(|e| e.to_string())?;
+        let r0 = Instant::now();
+        eng.encode_refinement(&mut ws, &mut es);
+        let r1 = Instant::now();
+        eng.encode_backbone(&pt, &mut ws, &mut et).map_err(|e| e.to_string())?;
+        let r2 = Instant::now();
+        eng.encode_refinement(&mut ws, &mut et);
         let t1 = Instant::now();
         eng.prepare_target(&mut ws, &mut et);
         let t2 = Instant::now();
-        for chunk in q.chunks(l) {
+        let mut first = 0.0;
+        for (i, chunk) in q.chunks(l).enumerate() {
+            let b0 = Instant::now();
             eng.match_batch(&mut ws, &es, &mut et, chunk, &mut out, None).map_err(|e| e.to_string())?;
+            if i == 0 {
+                first = b0.elapsed().as_secs_f64() * 1e3;
+            }
         }
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        Ok([ms(t0, t1), ms(t1, t2), ms(t2, t3), ms(t0, t3)])
+        let refine = ms(r0, r1) + ms(r2, t1);
+        Ok([ms(t0, t1) - refine, refine, ms(t1, t2), ms(t2, t3), first, ms(t0, t3)])
     };
     let sam = if with_reference {
         Some(Sam::new(reference::var_builder(&w, &Device::Cpu).map_err(|e| e.to_string())?, spec).map_err(|e| e.to_string())?)
@@ -170,33 +205,43 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
     };
     let tensor = |p: &Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).map_err(|e| e.to_string());
     let (st, tt) = (tensor(&ps)?, tensor(&pt)?);
-    let reference_run = |sam: &Sam| -> Result<f64, String> {
+    // The reference's whole match_grid, and its encoding + first batch alone.
+    let reference_run = |sam: &Sam| -> Result<(f64, f64), String> {
         let t0 = Instant::now();
         let s = sam.encode(&st).map_err(|e| e.to_string())?;
         let t = sam.encode(&tt).map_err(|e| e.to_string())?;
-        for chunk in q.chunks(l) {
+        let mut one = 0.0;
+        for (i, chunk) in q.chunks(l).enumerate() {
             sam.match_batch(&s, &t, chunk, None).map_err(|e| e.to_string())?;
+            if i == 0 {
+                one = t0.elapsed().as_secs_f64() * 1e3;
+            }
         }
-        Ok(t0.elapsed().as_secs_f64() * 1e3)
+        Ok((t0.elapsed().as_secs_f64() * 1e3, one))
     };
     engine_run()?;
     if let Some(s) = &sam {
         reference_run(s)?;
     }
-    let mut stages: [Vec<f64>; 4] = Default::default();
-    let mut refs = Vec::new();
+    let mut stages: [Vec<f64>; 6] = Default::default();
+    let (mut refs, mut ref_one) = (Vec::new(), Vec::new());
+    let mut one = Vec::new();
     for _ in 0..reps.max(1) {
         let t = engine_run()?;
+        // One forward with a single batch: both encodings, the target, the first batch.
+        one.push(t[0] + t[1] + t[2] + t[4]);
         for (v, x) in stages.iter_mut().zip(t) {
             v.push(x);
         }
         if let Some(s) = &sam {
-            refs.push(reference_run(s)?);
+            let (all, first) = reference_run(s)?;
+            refs.push(all);
+            ref_one.push(first);
         }
     }
     let size = sam_spec::InputSize { width: ps.width, height: ps.height };
     let gflop = spec.flops(size, q.len()).total() as f64 * 1e-9;
-    let names = ["cnns", "target", "batches", "match_grid"];
+    let names = ["backbone", "refinement", "target", "batches", "batch", "match_grid"];
     let mb = |b: usize| b as f64 / 1e6;
     let (weights_mb, activations_mb) = (mb(eng.weight_bytes()), mb(ws.bytes() + es.bytes() + et.bytes()));
     Ok(BenchReport {
@@ -206,9 +251,12 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
         threads: eng.threads(),
         isa: eng.attention_kernel().to_string(),
         queries: q.len(),
+        batch_queries: l,
         gflop,
         stages: names.iter().zip(stages).map(|(n, v)| (n.to_string(), stat(v))).collect(),
+        forward_one: stat(one),
         reference: (!refs.is_empty()).then(|| stat(refs)),
+        reference_one: (!ref_one.is_empty()).then(|| stat(ref_one)),
         peak_gflops: fma_peak_gflops(eng.isa(), eng.threads(), 300),
         peak_rss_mb: peak_rss_mb(),
         weights_mb,
@@ -221,6 +269,8 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
 #[serde(deny_unknown_fields)]
 pub struct Budget {
     pub min_ratio: Option<f64>,
+    /// Reference / engine for one forward with a single batch of L queries.
+    pub min_ratio_one: Option<f64>,
     pub max_ms: Option<f64>,
     /// Share of the measured FMA peak the engine must reach.
     pub min_peak_share: Option<f64>,
@@ -239,6 +289,13 @@ pub fn check(report: &BenchReport, budgets: &str) -> Result<Vec<String>, String>
         match report.ratio() {
             Some(r) if r < min => out.push(format!("ratio {r:.1}x is under the budget of {min}x")),
             None => out.push("the ratio budget needs the reference run (drop --no-reference)".to_string()),
+            _ => {}
+        }
+    }
+    if let Some(min) = b.min_ratio_one {
+        match report.ratio_one() {
+            Some(r) if r < min => out.push(format!("one-batch ratio {r:.1}x is under the budget of {min}x")),
+            None => out.push("the one-batch ratio budget needs the reference run (drop --no-reference)".to_string()),
             _ => {}
         }
     }
@@ -269,9 +326,12 @@ mod tests {
             threads: 2,
             isa: "x".into(),
             queries: 1,
+            batch_queries: 1,
             gflop: 100.0,
             stages: vec![("match_grid".into(), s(ms))],
+            forward_one: s(ms),
             reference: reference.map(s),
+            reference_one: reference.map(s),
             peak_gflops: 200.0,
             peak_rss_mb: 1.0,
             weights_mb: 1.0,
@@ -284,8 +344,8 @@ mod tests {
         // 100 GFLOP in 1000 ms = 100 GFLOP/s = 50% of peak.
         assert!(check(&report("sam", 1000.0, Some(20_000.0)), BUDGETS).unwrap().is_empty());
         let broken = check(&report("sam", 6000.0, Some(30_000.0)), BUDGETS).unwrap();
-        assert_eq!(broken.len(), 2, "{broken:?}"); // 5x < 10x, 6000 ms > 5000 ms
-        assert_eq!(check(&report("sam", 1000.0, None), BUDGETS).unwrap().len(), 1);
+        assert_eq!(broken.len(), 3, "{broken:?}"); // 5x < 10x, 5x < 8x for one batch, 6000 ms > 5000 ms
+        assert_eq!(check(&report("sam", 1000.0, None), BUDGETS).unwrap().len(), 2);
         let share = "[sam-tiny]\nmin_peak_share = 0.6\n";
         assert_eq!(check(&report("sam-tiny", 1000.0, None), share).unwrap().len(), 1);
         assert!(check(&report("other", 1e9, None), BUDGETS).unwrap().is_empty());

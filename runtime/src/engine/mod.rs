@@ -302,6 +302,12 @@ impl<E: Elem> Engine<E> {
 
     /// Backbone, positional encoding and refinement features of one prepared image.
     pub fn encode(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
+        self.encode_inner(img, ws, out)?;
+        self.encode_refinement(ws, out);
+        Ok(())
+    }
+
+    fn encode_inner(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
         let s = &self.spec;
         let (w, h, c) = (img.width, img.height, img.channels);
         let div = s.input.divisible_by;
@@ -374,14 +380,24 @@ impl<E: Elem> Engine<E> {
                 }
             }
         }
-        // Refinement CNN + FPN.
+        Ok(())
+    }
+
+    /// [`encode`](Self::encode) without the refinement features (timed on its own by
+    /// `sam bench`); [`encode_refinement`](Self::encode_refinement) adds them.
+    pub fn encode_backbone(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
+        self.encode_inner(img, ws, out)
+    }
+
+    /// The refinement CNN + FPN features of the image the last `encode_backbone` saw.
+    pub fn encode_refinement(&self, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) {
         if let Some((cnn, laterals)) = &self.model.refinement {
-            let fc = s.refinement.fpn_channels;
+            let (w, h, c) = (out.width, out.height, self.spec.input.color.channels());
+            let fc = self.spec.refinement.fpn_channels;
             ensure(&mut out.refine, w * h * fc);
             out.refine[..w * h * fc].fill(E::default());
             self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
         }
-        Ok(())
     }
 
     /// Runs a CNN on `ws.img`; the last stage's output ends in `ws.cnn[0]`. With an FPN,
