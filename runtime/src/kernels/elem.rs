@@ -206,11 +206,19 @@ mod simd {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn h2f_avx512(src: &[f16], dst: &mut [f32]) {
         let n = src.len().min(dst.len());
+        let (s, d) = (src.as_ptr() as *const i16, dst.as_mut_ptr());
         let mut i = 0;
+        // Unmasked, two vectors a step; the tail masked.
+        while i + 32 <= n {
+            let a = _mm512_cvtph_ps(_mm256_loadu_si256(s.add(i) as *const __m256i));
+            let b = _mm512_cvtph_ps(_mm256_loadu_si256(s.add(i + 16) as *const __m256i));
+            _mm512_storeu_ps(d.add(i), a);
+            _mm512_storeu_ps(d.add(i + 16), b);
+            i += 32;
+        }
         while i < n {
             let m: __mmask16 = if n - i >= 16 { 0xffff } else { ((1u32 << (n - i)) - 1) as u16 };
-            let h = _mm256_maskz_loadu_epi16(m, src.as_ptr().add(i) as *const i16);
-            _mm512_mask_storeu_ps(dst.as_mut_ptr().add(i), m, _mm512_cvtph_ps(h));
+            _mm512_mask_storeu_ps(d.add(i), m, _mm512_cvtph_ps(_mm256_maskz_loadu_epi16(m, s.add(i))));
             i += 16;
         }
     }
@@ -218,11 +226,18 @@ mod simd {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn f2h_avx512(src: &[f32], dst: &mut [f16]) {
         let n = src.len().min(dst.len());
+        let (s, d) = (src.as_ptr(), dst.as_mut_ptr() as *mut i16);
         let mut i = 0;
+        while i + 32 <= n {
+            let a = _mm512_cvtps_ph::<RNE_SAE>(_mm512_loadu_ps(s.add(i)));
+            let b = _mm512_cvtps_ph::<RNE_SAE>(_mm512_loadu_ps(s.add(i + 16)));
+            _mm256_storeu_si256(d.add(i) as *mut __m256i, a);
+            _mm256_storeu_si256(d.add(i + 16) as *mut __m256i, b);
+            i += 32;
+        }
         while i < n {
             let m: __mmask16 = if n - i >= 16 { 0xffff } else { ((1u32 << (n - i)) - 1) as u16 };
-            let h = _mm512_cvtps_ph::<RNE_SAE>(_mm512_maskz_loadu_ps(m, src.as_ptr().add(i)));
-            _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i) as *mut i16, m, h);
+            _mm256_mask_storeu_epi16(d.add(i), m, _mm512_cvtps_ph::<RNE_SAE>(_mm512_maskz_loadu_ps(m, s.add(i))));
             i += 16;
         }
     }
