@@ -4,6 +4,8 @@
 //! (bit-exact: widening is exact); the generated f16 kernels against the generic ones; the
 //! whole sam-tiny graph against the f32 engine within the tolerances of `tolerances.rs`.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use sam_runtime::engine::ops::{self, AttnScratch};
