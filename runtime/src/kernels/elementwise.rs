@@ -29,6 +29,26 @@ pub fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(bits)
 }
 
+/// `exp(x)` for the softmax's `exp(s - max)`, in fused multiply-adds: `n = rne(x log2 e)`,
+/// `r = x - n ln2` (two FMAs, Cody-Waite), Cephes' polynomial, `2^n` applied exactly
+/// (`vscalefps` on AVX-512). 15 vector operations instead of `exp_f32`'s 22: the
+/// exponential is a fifth of attention's work. Valid for `x ≤ 88.3`; below -87 it returns
+/// `exp(-87)` (1.6e-38, nothing next to the row's maximum, 1). `mul_add` is a correctly
+/// rounded FMA on every target, so the SIMD paths give these bits.
+#[inline(always)]
+pub fn exp_softmax(x: f32) -> f32 {
+    let x = x.max(-87.0);
+    let n = (x * std::f32::consts::LOG2_E).round_ties_even();
+    let r = n.mul_add(-0.693_359_4, x);
+    let r = n.mul_add(2.121_944_4e-4, r);
+    let mut p: f32 = 1.987_569_1e-4;
+    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+        p = p.mul_add(r, c);
+    }
+    let y = p.mul_add(r * r, r) + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
 /// Lanes of the partial sums in [`exp_sub_sum`]: element `i` of a full chunk goes to lane
 /// `i % 16`, so the 16-wide AVX-512 and 2×8-wide AVX2 paths add in the scalar order.
 const LANES: usize = 16;
@@ -45,7 +65,7 @@ fn reduce16(s: &[f32; LANES]) -> f32 {
 fn exp_sub_sum(x: &mut [f32], max: f32) -> f32 {
     let mut s = [0f32; LANES];
     for (i, v) in x.iter_mut().enumerate() {
-        *v = exp_f32(*v - max);
+        *v = exp_softmax(*v - max);
         s[i % LANES] += *v;
     }
     reduce16(&s)
@@ -61,21 +81,19 @@ mod simd {
     use super::{reduce16, LANES};
     use core::arch::x86_64::*;
 
-    /// exp_f32 on 16 lanes, the same operations in the same order.
+    /// exp_softmax on 16 lanes, the same operations in the same order.
     #[target_feature(enable = "avx512f")]
     unsafe fn exp16(x: __m512) -> __m512 {
-        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.336_55)), _mm512_set1_ps(88.376_26));
-        let round = _mm512_set1_ps(12_582_912.0);
-        let t = _mm512_add_ps(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)), round);
-        let n = _mm512_sub_ps(t, round);
-        let r = _mm512_sub_ps(_mm512_sub_ps(x, _mm512_mul_ps(n, _mm512_set1_ps(0.693_359_4))), _mm512_mul_ps(n, _mm512_set1_ps(-2.121_944_4e-4)));
+        let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
+        let r = _mm512_fmadd_ps(n, _mm512_set1_ps(-0.693_359_4), x);
+        let r = _mm512_fmadd_ps(n, _mm512_set1_ps(2.121_944_4e-4), r);
         let mut p = _mm512_set1_ps(1.987_569_1e-4);
         for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
-            p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(c));
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
         }
-        let y = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(p, r), r), r), _mm512_set1_ps(1.0));
-        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(0x4b40_0000)), _mm512_set1_epi32(127)));
-        _mm512_mul_ps(y, _mm512_castsi512_ps(bits))
+        let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), _mm512_set1_ps(1.0));
+        _mm512_scalef_ps(y, n)
     }
 
     #[target_feature(enable = "avx512f")]
@@ -113,17 +131,16 @@ mod simd {
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn exp8(x: __m256) -> __m256 {
-        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.336_55)), _mm256_set1_ps(88.376_26));
-        let round = _mm256_set1_ps(12_582_912.0);
-        let t = _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)), round);
-        let n = _mm256_sub_ps(t, round);
-        let r = _mm256_sub_ps(_mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(0.693_359_4))), _mm256_mul_ps(n, _mm256_set1_ps(-2.121_944_4e-4)));
+        let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)));
+        let r = _mm256_fmadd_ps(n, _mm256_set1_ps(-0.693_359_4), x);
+        let r = _mm256_fmadd_ps(n, _mm256_set1_ps(2.121_944_4e-4), r);
         let mut p = _mm256_set1_ps(1.987_569_1e-4);
         for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
-            p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(c));
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
         }
-        let y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(p, r), r), r), _mm256_set1_ps(1.0));
-        let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(0x4b40_0000)), _mm256_set1_epi32(127)));
+        let y = _mm256_add_ps(_mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r), _mm256_set1_ps(1.0));
+        let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
         _mm256_mul_ps(y, _mm256_castsi256_ps(bits))
     }
 
@@ -144,7 +161,7 @@ mod simd {
         _mm256_storeu_ps(s.as_mut_ptr(), lo);
         _mm256_storeu_ps(s.as_mut_ptr().add(8), hi);
         for (i, v) in chunks.into_remainder().iter_mut().enumerate() {
-            *v = super::exp_f32(*v - max);
+            *v = super::exp_softmax(*v - max);
             s[i] += *v;
         }
         reduce16(&s)
