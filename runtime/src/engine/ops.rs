@@ -35,12 +35,8 @@ pub fn linear<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, th: &Threads, lin: &Lin
     });
 }
 
-/// Staging floats [`linear_rows`] needs for `m` rows (none when all is f32).
-pub fn linear_stage<X: Elem, Y: Elem>(m: usize, k: usize, n: usize) -> usize {
-    (if X::IS_F32 { 0 } else { m * k }) + if Y::IS_F32 { 0 } else { m * n }
-}
-
-/// Single-threaded [`linear`] on a block of rows; `buf` holds [`linear_stage`] floats.
+/// Single-threaded [`linear`] on a block of rows; `buf` holds the widened rows (half `X`)
+/// and the f32 output block (half `Y`): up to `m · (k + n)` floats.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, lin: &Linear<W>, x: &[X], ldx: usize, m: usize, y: &mut [Y], ldy: usize, buf: &mut [f32]) {
     let (k, n) = (lin.k, lin.n);
