@@ -107,6 +107,41 @@ fn correlation(c: &mut Criterion) {
     g.finish();
 }
 
+/// (layer, input H x W, cin, cout, kernel, stride)
+const CONV: [(&str, usize, usize, usize, usize, usize, usize); 4] = [
+    ("sam refinement stem 7x7 3->64 at 480x640", 480, 640, 3, 64, 7, 1),
+    ("sam refinement layer1 3x3 s2 64->64 at 480x640", 480, 640, 64, 64, 3, 2),
+    ("sam layer2 3x3 128->128 at 240x320 (Winograd)", 240, 320, 128, 128, 3, 1),
+    ("sam-tiny layer2 3x3 32->32 at 120x160 (Winograd)", 120, 160, 32, 32, 3, 1),
+];
+
+fn conv(c: &mut Criterion) {
+    use std::collections::BTreeMap;
+    let kern = Isa::detect().kernels().unwrap();
+    let th = Threads::new(0).unwrap();
+    let mut g = c.benchmark_group("conv");
+    g.sample_size(10);
+    for &(name, h, w, cin, cout, k, stride) in &CONV {
+        let x = rand(h * w * cin, 8);
+        let wt = rand(cout * cin * k * k, 9);
+        let mut t = BTreeMap::new();
+        t.insert("p.conv.weight".to_string(), (vec![cout, cin, k, k], wt.clone()));
+        for (n, v) in [("weight", 1.0f32), ("bias", 0.0), ("running_mean", 0.0), ("running_var", 1.0)] {
+            t.insert(format!("p.bn.{n}"), (vec![cout], vec![v; cout]));
+        }
+        let weights = sam_runtime::weights::Weights { tensors: t };
+        let cv = sam_runtime::engine::pack::Conv::<f32>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, true, kern.gemm.nr, true);
+        let sc = PerThread::new(th.count(), || vec![0.0; ops::conv_scratch(&cv)]);
+        let mut y = vec![0.0; (h / stride) * (w / stride) * cout];
+        g.throughput(Throughput::Elements((2 * (h / stride) * (w / stride) * cout * cin * k * k) as u64));
+        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::conv(&kern, &th, &cv, &x, h, w, &mut y, None, true, &sc)));
+        let xt = Tensor::from_slice(&x, (1, cin, h, w), &Device::Cpu).unwrap();
+        let wt = Tensor::from_slice(&wt, (cout, cin, k, k), &Device::Cpu).unwrap();
+        g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| xt.conv2d(&wt, k / 2, stride, 1, 1).unwrap().relu().unwrap()));
+    }
+    g.finish();
+}
+
 fn match_grid_of<E: Elem>(g: &mut criterion::BenchmarkGroup<criterion::measurement::WallTime>, name: &str) {
     let spec = sam_spec::Spec::shipped(name).unwrap();
     let eng = Engine::<E>::new(&spec, &sam_runtime::weights::init(&spec, 1), &EngineOptions::default()).unwrap();
@@ -142,5 +177,5 @@ fn match_grid(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, linear, attention, correlation, match_grid);
+criterion_group!(benches, linear, attention, correlation, conv, match_grid);
 criterion_main!(benches);
