@@ -109,3 +109,21 @@ fn cli_maps_draws_the_diagnostic_figure() {
     assert!(!out.status.success() && err.contains("outside"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn cli_match_runs_each_built_variant_and_refuses_others() {
+    let d = data_dir().join("homography/boat");
+    let (s, t) = (d.join("1.png"), d.join("2.png"));
+    let (s, t) = (s.to_str().unwrap(), t.to_str().unwrap());
+    let mut outs = Vec::new();
+    for v in sam_runtime::variants() {
+        let (ok, stdout, stderr) = sam(&["match", s, t, "--grid", "32", "--variant", v]);
+        assert!(ok, "{v}: {stderr}");
+        let list: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        outs.push((v, list.as_array().unwrap().len()));
+    }
+    // Every variant matches every query.
+    assert!(outs.windows(2).all(|w| w[0].1 == w[1].1), "{outs:?}");
+    let (ok, _, stderr) = sam(&["match", s, t, "--variant", "f8"]);
+    assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("f8"), "{stderr}");
+}

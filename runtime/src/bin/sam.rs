@@ -166,6 +166,9 @@ struct MatchArgs {
     /// Threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// f32, or f16 (half storage of weights and activations).
+    #[arg(long, default_value = "f32")]
+    variant: String,
 }
 
 #[derive(clap::Args)]
@@ -345,18 +348,31 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
     Ok(out)
 }
 
-fn match_cmd(a: MatchArgs) -> Result<(), String> {
-    use sam_runtime::pipeline::load_image;
-    let mut m = matcher(&a.weights, &a.spec, a.threads, a.mnn)?;
-    let src = load_image(&a.source).map_err(|e| e.to_string())?;
-    let tgt = load_image(&a.target).map_err(|e| e.to_string())?;
+/// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
+fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
+    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn)?;
+    let queries = a.queries.as_ref().map(|q| read_queries(q)).transpose()?;
     let start = std::time::Instant::now();
-    let res = match &a.queries {
-        Some(q) => m.match_points(&src, &tgt, &read_queries(q)?),
-        None => m.match_grid(&src, &tgt, a.grid),
+    let res = match &queries {
+        Some(q) => m.match_points(src, tgt, q),
+        None => m.match_grid(src, tgt, a.grid),
     }
     .map_err(|e| e.to_string())?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
+    Ok((res, ms, format!("{} ({}, {} threads)", m.spec().name, m.engine().attention_kernel(), m.engine().threads())))
+}
+
+fn match_cmd(a: MatchArgs) -> Result<(), String> {
+    use sam_runtime::pipeline::load_image;
+    if !sam_runtime::variants().contains(&a.variant.as_str()) {
+        return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
+    }
+    let src = load_image(&a.source).map_err(|e| e.to_string())?;
+    let tgt = load_image(&a.target).map_err(|e| e.to_string())?;
+    let (res, ms, what) = match a.variant.as_str() {
+        "f16" => run_match::<sam_runtime::kernels::f16>(&a, &src, &tgt)?,
+        _ => run_match::<f32>(&a, &src, &tgt)?,
+    };
     if let Some(v) = &a.viz {
         use sam_runtime::viz::{draw_matches, Colour};
         // With the mutual check, the figure shows the kept matches only.
@@ -415,11 +431,8 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
             std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display()))?;
             let kept = res.matches.iter().filter(|x| x.mutual != Some(false)).count();
             println!(
-                "{} matches ({kept} kept) in {ms:.0} ms with {} ({}, {} threads) -> {}",
+                "{} matches ({kept} kept) in {ms:.0} ms with {what} -> {}",
                 res.matches.len(),
-                m.spec().name,
-                m.engine().attention_kernel(),
-                m.engine().threads(),
                 p.display()
             );
         }
@@ -428,7 +441,7 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     Ok(())
 }
 
-fn matcher(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool) -> Result<sam_runtime::pipeline::Matcher, String> {
+fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
     let opts = MatchOptions { mutual, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
     match weights {
@@ -466,7 +479,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
-            let mut m = matcher(&a.weights, &a.spec, a.threads, true)?;
+            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true)?;
             run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }
