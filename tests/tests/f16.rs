@@ -17,7 +17,7 @@ use sam_runtime::pipeline::{load_image, prepare, Prepared};
 use sam_runtime::weights::{self, SplitMix};
 use sam_spec::Spec;
 
-use common::tolerances::F16_MAP_ABS;
+use common::tolerances::{F16_MAP_REL, F16_WINDOW_REL};
 
 fn rand(n: usize, rng: &mut SplitMix, scale: f32) -> Vec<f32> {
     (0..n).map(|_| rng.normal() as f32 * scale).collect()
@@ -190,8 +190,9 @@ fn run<E: Elem>(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, s: 
     Run { src: es, tgt: et, matches: out, maps, bytes }
 }
 
-/// The f32 window scores of query `i` around the f16 run's coarse match: the best and
-/// second-best, to tell a tie from an error.
+/// The f32 window scores of query `i` around its coarse match: the gap between the best
+/// and second-best, relative to the best's magnitude, to tell a tie from an error (window
+/// scores are unnormalised dot products, so their rounding error scales with them).
 fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32 {
     let (f, win) = (spec.refinement.fpn_channels, spec.refinement.window as isize);
     let (w, h) = (r.tgt.width, r.tgt.height);
@@ -208,28 +209,61 @@ fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32
         }
     }
     s.sort_by(|a, b| b.total_cmp(a));
-    s[0] - s[1]
+    (s[0] - s[1]) / s[0].abs().max(1e-6)
 }
 
 #[test]
 fn f16_engine_agrees_with_f32_and_halves_the_memory() {
     let spec = common::tiny_spec(192);
-    let w = weights::init(&spec, 21);
-    let s = prepared(&spec, "homography/graf/1.png", (220, 160, 320, 240));
-    let t = prepared(&spec, "homography/graf/2.png", (220, 160, 320, 240));
+    let (wr, ar) = agree(&spec, 21, ("homography/graf/1.png", "homography/graf/2.png"), (220, 160, 320, 240));
+    assert!(wr < 0.52 && ar < 0.55, "f16 memory is not about half: weights {wr:.3}, activations {ar:.3}");
+}
+
+#[test]
+fn f16_ablation_variants_agree_with_f32() {
+    // Dense masks with the positional encoding added (no concatenation), and the bare
+    // variant without latents, output cross-attention or refinement: the other data paths.
+    let tiny = include_str!("../../model-spec/specs/sam-tiny.toml");
+    let add = tiny
+        .replace("[[1, 1], [0, 1]]", "[[1, 1], [1, 1]]")
+        .replace("norm = \"split\"", "norm = \"full\"")
+        .replace("layout = \"concat\"", "layout = \"add\"")
+        .replace("channels = 64\nnormalization", "channels = 128\nnormalization")
+        .replace("channels = 64\nblocks = 1\nstride = 2", "channels = 128\nblocks = 1\nstride = 2");
+    let bare = tiny
+        .replace("latents = 32", "latents = 0")
+        .replace("output_cross_attention = true", "output_cross_attention = false")
+        .replace("enabled = true", "enabled = false");
+    for text in [add, bare] {
+        let mut spec = Spec::from_toml_str(&text).unwrap();
+        spec.input.longer_side = 128;
+        agree(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+    }
+}
+
+/// f16 against f32 on one pair, every ISA; returns the f16 / f32 memory ratios (weights,
+/// activations).
+fn agree(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u32, u32, u32, u32)) -> (f64, f64) {
+    let w = weights::init(spec, seed);
+    let s = prepared(spec, pair.0, crop);
+    let t = prepared(spec, pair.1, crop);
     let q: Vec<[usize; 2]> = (0..spec.latent.queries).map(|i| [(i * 37 + 5) % s.width, (i * 23 + 3) % s.height]).collect();
+    let mut ratios = (0.0, 0.0);
     for isa in Isa::available() {
-        let rf = run::<f32>(&spec, &w, isa, 2, &s, &t, &q);
-        let rh = run::<f16>(&spec, &w, isa, 2, &s, &t, &q);
+        let rf = run::<f32>(spec, &w, isa, 2, &s, &t, &q);
+        let rh = run::<f16>(spec, &w, isa, 2, &s, &t, &q);
         let tn = rf.tgt.tokens_len();
-        let worst = rf.maps.iter().zip(&rh.maps).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        let (mut agree, mut refined_same, mut refined_worst) = (0, 0, 0f32);
+        // Relative to the largest map value: unnormalised tokens (no output cross-attention)
+        // give larger scores and proportionally larger rounding.
+        let scale = rf.maps.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = rf.maps.iter().zip(&rh.maps).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) / scale;
+        let (mut agree, mut refined_same, mut worst_gap) = (0, 0, 0f32);
         for i in 0..q.len() {
             let (cf, ch) = (rf.matches.cells[i], rh.matches.cells[i]);
             let row = &rf.maps[i * tn..(i + 1) * tn];
             if cf != ch {
                 // Only a near-tie of the f32 map may flip the argmax.
-                assert!(row[cf] - row[ch] < F16_MAP_ABS, "{isa:?} query {i}: argmax {ch} vs f32 {cf} (gap {})", row[cf] - row[ch]);
+                assert!(row[cf] - row[ch] < F16_MAP_REL * scale, "{isa:?} query {i}: argmax {ch} vs f32 {cf} (gap {} of {scale})", row[cf] - row[ch]);
                 continue;
             }
             agree += 1;
@@ -237,21 +271,24 @@ fn f16_engine_agrees_with_f32_and_halves_the_memory() {
             if a == b {
                 refined_same += 1;
             } else {
-                let gap = window_gap(&rf, &spec, q[i], rf.matches.coarse[i]);
-                refined_worst = refined_worst.max(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt());
-                assert!(gap < F16_MAP_ABS, "{isa:?} query {i}: refined {b:?} vs f32 {a:?}, f32 window gap {gap}");
+                let gap = window_gap(&rf, spec, q[i], rf.matches.coarse[i]);
+                worst_gap = worst_gap.max(gap);
+                assert!(gap < F16_WINDOW_REL, "{isa:?} query {i}: refined {b:?} vs f32 {a:?}, f32 window gap {gap} (relative)");
             }
         }
-        let (wr, ar) = (rh.bytes.0 as f64 / rf.bytes.0 as f64, rh.bytes.1 as f64 / rf.bytes.1 as f64);
+        ratios = (rh.bytes.0 as f64 / rf.bytes.0 as f64, rh.bytes.1 as f64 / rf.bytes.1 as f64);
         eprintln!(
-            "{isa:?}: worst map diff {worst:e}, argmax agree {agree}/{}, refined same {refined_same}/{agree} (worst {refined_worst} px); memory f16/f32: weights {wr:.3}, activations {ar:.3}",
-            q.len()
+            "{} {isa:?}: worst map diff {worst:e} of the largest |value| {scale:e}, argmax agree {agree}/{}, refined same {refined_same}/{agree} (largest relative f32 window gap at a difference {worst_gap:e}); memory f16/f32: weights {:.3}, activations {:.3}",
+            spec.name,
+            q.len(),
+            ratios.0,
+            ratios.1
         );
-        assert!(worst < F16_MAP_ABS, "{isa:?}: maps differ by {worst}");
+        assert!(worst < F16_MAP_REL, "{isa:?}: maps differ by {worst} of the largest value");
         assert!(agree * 10 >= q.len() * 9, "{isa:?}: only {agree} argmax agree");
-        assert!(wr < 0.52 && ar < 0.55, "{isa:?}: f16 memory is not about half: weights {wr:.3}, activations {ar:.3}");
         // Bit-identical for another thread count.
-        let r1 = run::<f16>(&spec, &w, isa, 1, &s, &t, &q);
+        let r1 = run::<f16>(spec, &w, isa, 1, &s, &t, &q);
         assert_eq!((r1.matches, r1.maps), (rh.matches, rh.maps), "{isa:?}: 1 vs 2 threads");
     }
+    ratios
 }

@@ -22,7 +22,13 @@ pub const EXP_REL: f64 = 5e-7;
 /// GELU (tanh form) vs f64, absolute over 1 + |y|, same sweep / 8. Worst observed: 3.1e-7.
 pub const GELU_ABS: f64 = 2e-6;
 
-/// f16 engine vs f32 engine (sam-tiny, random weights, 192-pixel crops): map values; an
-/// argmax or refined match may differ only where the f32 scores' top two are closer.
-/// Worst observed: 3.2e-3 (AVX2/AVX-512), 2.9e-3 (scalar); 253/256 argmax agree.
-pub const F16_MAP_ABS: f32 = 1e-2;
+/// f16 engine vs f32 engine (sam-tiny and two ablations, random weights, real crops): map
+/// values relative to the largest |value| of the f32 maps; an argmax may differ only where
+/// the f32 map's top two are closer than this (same scale). Worst observed: 2.4e-3 (dense
+/// masks, added PE), 1.1e-3 (sam-tiny), 8.6e-4 (no latents, output CA or refinement).
+pub const F16_MAP_REL: f32 = 1e-2;
+
+/// f16 vs f32: a refined match may differ only where the f32 window's best two scores are
+/// closer than this, relative to the best (window scores are unnormalised dot products).
+/// Worst observed at a difference: 2.5e-4.
+pub const F16_WINDOW_REL: f32 = 2e-3;
