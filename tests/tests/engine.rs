@@ -100,15 +100,7 @@ fn tiny_engine_matches_the_reference() {
 
 #[test]
 fn ablation_variants_match_the_reference() {
-    let tiny = include_str!("../../model-spec/specs/sam-tiny.toml");
-    let dense = tiny.replace("[[1, 1], [0, 1]]", "[[1, 1], [1, 1]]").replace("norm = \"split\"", "norm = \"full\"");
-    let bare = tiny
-        .replace("latents = 32", "latents = 0")
-        .replace("output_cross_attention = true", "output_cross_attention = false")
-        .replace("enabled = true", "enabled = false");
-    for text in [dense, bare] {
-        let mut spec = Spec::from_toml_str(&text).unwrap();
-        spec.input.longer_side = 128;
+    for (_, spec) in common::tiny_ablations() {
         check_against_reference(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
     }
 }

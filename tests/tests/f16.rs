@@ -221,22 +221,9 @@ fn f16_engine_agrees_with_f32_and_halves_the_memory() {
 
 #[test]
 fn f16_ablation_variants_agree_with_f32() {
-    // Dense masks with the positional encoding added (no concatenation), and the bare
-    // variant without latents, output cross-attention or refinement: the other data paths.
-    let tiny = include_str!("../../model-spec/specs/sam-tiny.toml");
-    let add = tiny
-        .replace("[[1, 1], [0, 1]]", "[[1, 1], [1, 1]]")
-        .replace("norm = \"split\"", "norm = \"full\"")
-        .replace("layout = \"concat\"", "layout = \"add\"")
-        .replace("channels = 64\nnormalization", "channels = 128\nnormalization")
-        .replace("channels = 64\nblocks = 1\nstride = 2", "channels = 128\nblocks = 1\nstride = 2");
-    let bare = tiny
-        .replace("latents = 32", "latents = 0")
-        .replace("output_cross_attention = true", "output_cross_attention = false")
-        .replace("enabled = true", "enabled = false");
-    for text in [add, bare] {
-        let mut spec = Spec::from_toml_str(&text).unwrap();
-        spec.input.longer_side = 128;
+    // Dense masks, the positional encoding added, no latents / output CA / refinement:
+    // the other data paths.
+    for (_, spec) in common::tiny_ablations() {
         agree(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
     }
 }

@@ -41,3 +41,25 @@ pub fn real_image(spec: &Spec, rel: &str, crop: (u32, u32, u32, u32)) -> Tensor 
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
 }
+
+/// sam-tiny's ablation variants at a 128-pixel input (the paper's Table 4): dense masks with
+/// full norms, the same with the positional encoding added instead of concatenated, and the
+/// bare variant without latents, output cross-attention or refinement.
+pub fn tiny_ablations() -> [(&'static str, Spec); 3] {
+    let tiny = include_str!("../../../model-spec/specs/sam-tiny.toml");
+    let dense = tiny.replace("[[1, 1], [0, 1]]", "[[1, 1], [1, 1]]").replace("norm = \"split\"", "norm = \"full\"");
+    let add = dense
+        .replace("layout = \"concat\"", "layout = \"add\"")
+        .replace("channels = 64\nnormalization", "channels = 128\nnormalization")
+        .replace("channels = 64\nblocks = 1\nstride = 2", "channels = 128\nblocks = 1\nstride = 2");
+    let bare = tiny
+        .replace("latents = 32", "latents = 0")
+        .replace("output_cross_attention = true", "output_cross_attention = false")
+        .replace("enabled = true", "enabled = false");
+    [("dense", dense), ("add", add), ("bare", bare)].map(|(n, t)| {
+        let mut s = Spec::from_toml_str(&t).unwrap();
+        s.input.longer_side = 128;
+        s.validate().unwrap();
+        (n, s)
+    })
+}
