@@ -43,7 +43,7 @@ fn converters_are_bit_exact_with_the_software_conversion() {
         let k = isa.kernels().unwrap();
         for len in [0usize, 1, 7, 8, 15, 16, 17, 33, halves.len()] {
             let mut got = vec![0f32; len];
-            (k.h2f)(&halves[..len], &mut got);
+            (k.gemm.h2f)(&halves[..len], &mut got);
             for (h, g) in halves[..len].iter().zip(&got) {
                 assert!(same_bits(h.to_f32(), *g), "{isa:?} h2f {:#06x}: {g} vs {}", h.to_bits(), h.to_f32());
             }

@@ -302,12 +302,14 @@ impl<E: Elem> Engine<E> {
 
     /// Backbone, positional encoding and refinement features of one prepared image.
     pub fn encode(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
-        self.encode_inner(img, ws, out)?;
+        self.encode_backbone(img, ws, out)?;
         self.encode_refinement(ws, out);
         Ok(())
     }
 
-    fn encode_inner(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
+    /// [`encode`](Self::encode) without the refinement features (timed on its own by
+    /// `sam bench`); [`encode_refinement`](Self::encode_refinement) adds them.
+    pub fn encode_backbone(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
         let s = &self.spec;
         let (w, h, c) = (img.width, img.height, img.channels);
         let div = s.input.divisible_by;
@@ -381,12 +383,6 @@ impl<E: Elem> Engine<E> {
             }
         }
         Ok(())
-    }
-
-    /// [`encode`](Self::encode) without the refinement features (timed on its own by
-    /// `sam bench`); [`encode_refinement`](Self::encode_refinement) adds them.
-    pub fn encode_backbone(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
-        self.encode_inner(img, ws, out)
     }
 
     /// The refinement CNN + FPN features of the image the last `encode_backbone` saw.

@@ -1,6 +1,5 @@
 //! Layer ops built from the kernels: every op splits its output into tasks of fixed size
 //! (never sized by the thread count), so results are identical for any number of threads.
-
 //!
 //! Buffers are of the engine's storage type (f32, or half in the f16 variant); every op
 //! widens what it reads into f32 blocks, computes in f32 and rounds what it stores.
@@ -50,23 +49,17 @@ pub fn linear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, lin: &Linear<W>, x
             (xa, k)
         }
     };
+    let add_bias = |row: &mut [f32]| row.iter_mut().zip(&lin.bias).for_each(|(v, b)| *v += b);
     match Y::as_f32_mut(y) {
         Some(yf) => {
             kern.gemm.run(m, a, lda, lin.panels(), yf, ldy, false);
-            for r in 0..m {
-                for (v, b) in yf[r * ldy..r * ldy + n].iter_mut().zip(&lin.bias) {
-                    *v += b;
-                }
-            }
+            (0..m).for_each(|r| add_bias(&mut yf[r * ldy..r * ldy + n]));
         }
         None => {
             let c = &mut cbuf[..m * n];
             kern.gemm.run(m, a, lda, lin.panels(), c, n, false);
-            for r in 0..m {
-                let row = &mut c[r * n..(r + 1) * n];
-                for (v, b) in row.iter_mut().zip(&lin.bias) {
-                    *v += b;
-                }
+            for (r, row) in c.chunks_exact_mut(n).enumerate() {
+                add_bias(row);
                 Y::store(kern, row, &mut y[r * ldy..r * ldy + n]);
             }
         }

@@ -22,8 +22,11 @@ pub trait Elem: Copy + Default + Send + Sync + PartialEq + std::fmt::Debug + 'st
     /// The buffer itself when it holds f32 already.
     fn as_f32(s: &[Self]) -> Option<&[f32]>;
     fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]>;
-    /// `dst[i] = src[i]` widened (the kernel table's converter).
-    fn load(k: &Kernels, src: &[Self], dst: &mut [f32]);
+    /// `dst[i] = src[i]` widened.
+    #[inline(always)]
+    fn load(k: &Kernels, src: &[Self], dst: &mut [f32]) {
+        Self::widen(&k.gemm, src, dst)
+    }
     /// `dst[i] = src[i]` rounded to nearest even.
     fn store(k: &Kernels, src: &[f32], dst: &mut [Self]);
     /// One GEMM microkernel call on a packed panel of this type.
@@ -32,7 +35,7 @@ pub trait Elem: Copy + Default + Send + Sync + PartialEq + std::fmt::Debug + 'st
     /// As [`super::micro::scalar::kernel`].
     #[allow(clippy::too_many_arguments)]
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const Self, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool);
-    /// `dst = src` widened, for the GEMM (its own converter).
+    /// `dst = src` widened, with the GEMM's converter (the GEMM has no kernel table).
     fn widen(g: &Gemm, src: &[Self], dst: &mut [f32]);
     /// The Winograd transforms reading / writing this type.
     fn wino_input(k: &Kernels) -> InputFn<Self>;
@@ -59,10 +62,6 @@ impl Elem for f32 {
     #[inline(always)]
     fn as_f32_mut(s: &mut [f32]) -> Option<&mut [f32]> {
         Some(s)
-    }
-    #[inline(always)]
-    fn load(_: &Kernels, src: &[f32], dst: &mut [f32]) {
-        dst.copy_from_slice(src)
     }
     #[inline(always)]
     fn store(_: &Kernels, src: &[f32], dst: &mut [f32]) {
@@ -103,10 +102,6 @@ impl Elem for f16 {
     #[inline(always)]
     fn as_f32_mut(_: &mut [f16]) -> Option<&mut [f32]> {
         None
-    }
-    #[inline(always)]
-    fn load(k: &Kernels, src: &[f16], dst: &mut [f32]) {
-        (k.h2f)(src, dst)
     }
     #[inline(always)]
     fn store(k: &Kernels, src: &[f32], dst: &mut [f16]) {

@@ -60,7 +60,6 @@ impl Isa {
             Isa::Scalar => Kernels {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, h2f: elem::h2f__scalar },
-                h2f: elem::h2f__scalar,
                 f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
                 row_max: e::row_max_f32__scalar,
@@ -75,7 +74,6 @@ impl Isa {
             Isa::Avx2 => Kernels {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, h2f: elem::h2f__avx2 },
-                h2f: elem::h2f__avx2,
                 f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
                 row_max: e::row_max_f32__avx2,
@@ -90,7 +88,6 @@ impl Isa {
             Isa::Avx512 => Kernels {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, h2f: elem::h2f__avx512 },
-                h2f: elem::h2f__avx512,
                 f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
                 row_max: e::row_max_f32__avx512,
@@ -120,9 +117,8 @@ pub struct Kernels {
     pub gelu: fn(&mut [f32]),
     /// LayerNorm of one vector in place: `(x - mean) / sqrt(var + eps) * w + b`.
     pub layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
-    /// Half ↔ f32 slice conversions (round to nearest even), the half variant's loads and
-    /// stores.
-    pub h2f: elem::H2F,
+    /// f32 → half slice conversion (round to nearest even), the half variant's stores; its
+    /// loads widen with `gemm.h2f`.
     pub f2h: elem::F2H,
     /// Winograd F(2×2, 3×3) input and output transforms of a block of tiles.
     pub wino_input: winograd::InputFn<f32>,
