@@ -29,12 +29,12 @@ const LINEAR: [(&str, usize, usize, usize); 4] = [
     ("sam-tiny latent q/k (288 x 128 -> 128)", 288, 128, 128),
 ];
 
-/// (layer, queries, keys, D, heads)
-const ATTENTION: [(&str, usize, usize, usize, usize); 4] = [
-    ("sam input CA 1152q x 19200k", 1152, 19200, 256, 8),
-    ("sam self 1152 x 1152", 1152, 1152, 256, 8),
-    ("sam output CA 19200q x 1152k", 19200, 1152, 256, 8),
-    ("sam-tiny input CA 288q x 10800k", 288, 10800, 128, 4),
+/// (layer, spec, queries, keys, D, heads)
+const ATTENTION: [(&str, &str, usize, usize, usize, usize); 4] = [
+    ("sam input CA 1152q x 19200k", "sam", 1152, 19200, 256, 8),
+    ("sam self 1152 x 1152", "sam", 1152, 1152, 256, 8),
+    ("sam output CA 19200q x 1152k", "sam", 19200, 1152, 256, 8),
+    ("sam-tiny input CA 288q x 10800k", "sam-tiny", 288, 10800, 128, 4),
 ];
 
 fn linear(c: &mut Criterion) {
@@ -60,7 +60,7 @@ fn attention(c: &mut Criterion) {
     let th = Threads::new(0).unwrap();
     let mut g = c.benchmark_group("attention");
     g.sample_size(10);
-    for &(name, nq, nk, d, heads) in &ATTENTION {
+    for &(name, spec, nq, nk, d, heads) in &ATTENTION {
         let (q, k, v) = (rand(nq * d, 3), rand(nk * d, 4), rand(nk * d, 5));
         let (kl, vl) = ops::heads_len(&kern, nk, d, heads);
         let (mut kp, mut vp) = (vec![0.0; kl], vec![0.0; vl]);
@@ -68,7 +68,13 @@ fn attention(c: &mut Criterion) {
         let sc = PerThread::new(th.count(), || AttnScratch::new(d / heads));
         let mut out = vec![0.0; nq * d];
         g.throughput(Throughput::Elements((4 * nq * nk * d) as u64));
-        g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
+        // The generated kernel the engine runs for this spec (head width and score-tile
+        // depth fixed), and the generic one it falls back to for a spec not compiled in.
+        if let Some(c) = sam_runtime::engine::compiled::COMPILED_F32.iter().find(|c| c.name == spec) {
+            let gen = (c.kernels)(kern.isa).attn_self;
+            g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| gen(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
+        }
+        g.bench_function(BenchmarkId::new("generic", name), |b| b.iter(|| ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
         if nq * nk <= 1152 * 1152 {
             // candle's naive attention materialises the scores; only the small shape here.
             let dh = d / heads;

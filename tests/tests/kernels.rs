@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::tolerances::{EXP_REL, GELU_ABS, GEMM_REL_PER_SQRT_K};
+use common::tolerances::{EXP_REL, EXP_REL_PER_X, GELU_ABS, GEMM_REL_PER_SQRT_K};
 use proptest::prelude::*;
 use sam_runtime::kernels::{pack_b, pack_b_transposed, packed_len, Isa, Panels};
 use sam_runtime::weights::SplitMix;
@@ -91,7 +91,7 @@ fn exp_and_gelu_worst_errors_on_a_sweep() {
         let mut v = [x];
         (oracle.exp_sub_sum)(&mut v, 0.0);
         let e = (x as f64).exp();
-        we = we.max(((v[0] as f64 - e) / e).abs());
+        we = we.max(((v[0] as f64 - e) / e).abs() / (EXP_REL + EXP_REL_PER_X * x.abs() as f64));
         let xg = x / 8.0;
         let mut g = [xg];
         (oracle.gelu)(&mut g);
@@ -99,8 +99,8 @@ fn exp_and_gelu_worst_errors_on_a_sweep() {
         let want = 0.5 * xd * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
         wg = wg.max((g[0] as f64 - want).abs() / (1.0 + want.abs()));
     }
-    eprintln!("worst exp relative error {we:.2e}, worst GELU error {wg:.2e}");
-    assert!(we < EXP_REL && wg < GELU_ABS);
+    eprintln!("worst exp relative error {we:.2} of its bound, worst GELU error {wg:.2e}");
+    assert!(we < 1.0 && wg < GELU_ABS);
 }
 
 proptest! {
@@ -142,7 +142,8 @@ proptest! {
         let oracle = Isa::Scalar.kernels().unwrap();
         let mut v = [x];
         (oracle.exp_sub_sum)(&mut v, 0.0);
-        prop_assert!(((v[0] as f64 - (x as f64).exp()) / (x as f64).exp()).abs() < EXP_REL, "exp({}) = {}", x, v[0]);
+        let bound = EXP_REL + EXP_REL_PER_X * x.abs() as f64;
+        prop_assert!(((v[0] as f64 - (x as f64).exp()) / (x as f64).exp()).abs() < bound, "exp({}) = {}", x, v[0]);
         let mut g = [x / 8.0];
         (oracle.gelu)(&mut g);
         let xd = (x / 8.0) as f64;

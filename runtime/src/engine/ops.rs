@@ -264,14 +264,17 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
             for r in 0..rows {
                 let row = &mut s[r * BK..r * BK + kn];
                 let mx = (kern.row_max)(row);
-                let mnew = m[r].max(mx);
-                let corr = exp_f32(m[r] - mnew);
-                let sum = (kern.exp_sub_sum)(row, mnew);
-                l[r] = l[r] * corr + sum;
-                m[r] = mnew;
-                for v in &mut o[r * dh..(r + 1) * dh] {
-                    *v *= corr;
+                // Rescale only when the running maximum grows (after the first tiles it
+                // rarely does): otherwise the factor is exp(0) = 1 exactly, a no-op.
+                if mx > m[r] {
+                    let corr = exp_f32(m[r] - mx);
+                    l[r] *= corr;
+                    m[r] = mx;
+                    for v in &mut o[r * dh..(r + 1) * dh] {
+                        *v *= corr;
+                    }
                 }
+                l[r] += (kern.exp_sub_sum)(row, m[r]);
             }
             kern.gemm.run(rows, s, BK, vpan.rows(k0, kn), o, dh, true);
         }

@@ -29,24 +29,35 @@ pub fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(bits)
 }
 
-/// `exp(x)` for the softmax's `exp(s - max)`, in fused multiply-adds: `n = rne(x log2 e)`,
-/// `r = x - n ln2` (two FMAs, Cody-Waite), Cephes' polynomial, `2^n` applied exactly
-/// (`vscalefps` on AVX-512). 15 vector operations instead of `exp_f32`'s 22: the
-/// exponential is a fifth of attention's work. Valid for `x ≤ 88.3`; below -87 it returns
-/// `exp(-87)` (1.6e-38, nothing next to the row's maximum, 1). `mul_add` is a correctly
-/// rounded FMA on every target, so the SIMD paths give these bits.
+/// `2^t` for the softmax's `exp(s - max) = 2^(s log2 e - max log2 e)`, `t` formed by one
+/// FMA per score (`exp2_arg`): `n = rne(t)`, `f = t - n` (exact), a degree-5 polynomial
+/// for `2^f` on [-1/2, 1/2] (relative error 1.9e-7, fitted to the relative error in f32
+/// Horner form), `2^n` applied exactly (`vscalefps` on AVX-512). 11 vector operations per
+/// score instead of Cephes' 16: the exponential is a fifth of attention's work. `t` is
+/// clamped at -126 (2^-126, nothing next to the row's maximum, 1); valid for `t ≤ 127`.
+/// The rounding of `t` adds `|t| · 2^-24 · ln 2` of relative error, largest on terms that
+/// are already negligible. `mul_add` is a correctly rounded FMA on every target, so the
+/// SIMD paths give these bits.
 #[inline(always)]
-pub fn exp_softmax(x: f32) -> f32 {
-    let x = x.max(-87.0);
-    let n = (x * std::f32::consts::LOG2_E).round_ties_even();
-    let r = n.mul_add(-0.693_359_4, x);
-    let r = n.mul_add(2.121_944_4e-4, r);
-    let mut p: f32 = 1.987_569_1e-4;
-    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
-        p = p.mul_add(r, c);
+pub fn exp2_softmax(t: f32) -> f32 {
+    let t = t.max(-126.0);
+    let n = t.round_ties_even();
+    let f = t - n;
+    let mut p: f32 = EXP2_POLY[5];
+    for c in [EXP2_POLY[4], EXP2_POLY[3], EXP2_POLY[2], EXP2_POLY[1], EXP2_POLY[0]] {
+        p = p.mul_add(f, c);
     }
-    let y = p.mul_add(r * r, r) + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// `2^f ≈ Σ c_i f^i` on [-1/2, 1/2] (weighted least squares on Chebyshev nodes).
+const EXP2_POLY: [f32; 6] = [1.000_000_1, 0.693_146_94, 0.240_221_22, 0.055_507_425, 0.009_675_46, 0.001_326_697];
+
+/// The exponent of `exp(x - max)` in base 2: `x log2 e - max log2 e`, one FMA given
+/// `nm = -(max log2 e)`.
+#[inline(always)]
+fn exp2_arg(x: f32, nm: f32) -> f32 {
+    x.mul_add(std::f32::consts::LOG2_E, nm)
 }
 
 /// Lanes of the partial sums in [`exp_sub_sum`]: element `i` of a full chunk goes to lane
@@ -64,8 +75,9 @@ fn reduce16(s: &[f32; LANES]) -> f32 {
 /// Scalar oracle of `x[i] = exp(x[i] - max)`, returning the sum.
 fn exp_sub_sum(x: &mut [f32], max: f32) -> f32 {
     let mut s = [0f32; LANES];
+    let nm = -(max * std::f32::consts::LOG2_E);
     for (i, v) in x.iter_mut().enumerate() {
-        *v = exp_softmax(*v - max);
+        *v = exp2_softmax(exp2_arg(*v, nm));
         s[i % LANES] += *v;
     }
     reduce16(&s)
@@ -78,38 +90,36 @@ fn row_max(x: &[f32]) -> f32 {
 
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{reduce16, LANES};
+    use super::{reduce16, EXP2_POLY, LANES};
     use core::arch::x86_64::*;
 
-    /// exp_softmax on 16 lanes, the same operations in the same order.
+    /// exp2_softmax of `exp2_arg(x)` on 16 lanes, the same operations in the same order.
     #[target_feature(enable = "avx512f")]
-    unsafe fn exp16(x: __m512) -> __m512 {
-        let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
-        let r = _mm512_fmadd_ps(n, _mm512_set1_ps(-0.693_359_4), x);
-        let r = _mm512_fmadd_ps(n, _mm512_set1_ps(2.121_944_4e-4), r);
-        let mut p = _mm512_set1_ps(1.987_569_1e-4);
-        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
-            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    unsafe fn exp16(x: __m512, nm: __m512) -> __m512 {
+        let t = _mm512_max_ps(_mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), nm), _mm512_set1_ps(-126.0));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm512_sub_ps(t, n);
+        let mut p = _mm512_set1_ps(EXP2_POLY[5]);
+        for c in [EXP2_POLY[4], EXP2_POLY[3], EXP2_POLY[2], EXP2_POLY[1], EXP2_POLY[0]] {
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
         }
-        let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), _mm512_set1_ps(1.0));
-        _mm512_scalef_ps(y, n)
+        _mm512_scalef_ps(p, n)
     }
 
     #[target_feature(enable = "avx512f")]
     pub unsafe fn exp_sub_sum_avx512(x: &mut [f32], max: f32) -> f32 {
-        let m = _mm512_set1_ps(max);
+        let nm = _mm512_set1_ps(-(max * std::f32::consts::LOG2_E));
         let mut acc = _mm512_setzero_ps();
         let mut chunks = x.chunks_exact_mut(LANES);
         for c in &mut chunks {
-            let v = exp16(_mm512_sub_ps(_mm512_loadu_ps(c.as_ptr()), m));
+            let v = exp16(_mm512_loadu_ps(c.as_ptr()), nm);
             _mm512_storeu_ps(c.as_mut_ptr(), v);
             acc = _mm512_add_ps(acc, v);
         }
         let rem = chunks.into_remainder();
         if !rem.is_empty() {
             let k: __mmask16 = ((1u32 << rem.len()) - 1) as u16;
-            let v = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, rem.as_ptr()), m));
+            let v = exp16(_mm512_maskz_loadu_ps(k, rem.as_ptr()), nm);
             _mm512_mask_storeu_ps(rem.as_mut_ptr(), k, v);
             acc = _mm512_mask_add_ps(acc, k, acc, v);
         }
@@ -130,28 +140,27 @@ mod simd {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn exp8(x: __m256) -> __m256 {
-        let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
-        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)));
-        let r = _mm256_fmadd_ps(n, _mm256_set1_ps(-0.693_359_4), x);
-        let r = _mm256_fmadd_ps(n, _mm256_set1_ps(2.121_944_4e-4), r);
-        let mut p = _mm256_set1_ps(1.987_569_1e-4);
-        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
-            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+    unsafe fn exp8(x: __m256, nm: __m256) -> __m256 {
+        let t = _mm256_max_ps(_mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), nm), _mm256_set1_ps(-126.0));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm256_sub_ps(t, n);
+        let mut p = _mm256_set1_ps(EXP2_POLY[5]);
+        for c in [EXP2_POLY[4], EXP2_POLY[3], EXP2_POLY[2], EXP2_POLY[1], EXP2_POLY[0]] {
+            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(c));
         }
-        let y = _mm256_add_ps(_mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r), _mm256_set1_ps(1.0));
         let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
-        _mm256_mul_ps(y, _mm256_castsi256_ps(bits))
+        _mm256_mul_ps(p, _mm256_castsi256_ps(bits))
     }
 
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn exp_sub_sum_avx2(x: &mut [f32], max: f32) -> f32 {
-        let m = _mm256_set1_ps(max);
+        let nmf = -(max * std::f32::consts::LOG2_E);
+        let nm = _mm256_set1_ps(nmf);
         let (mut lo, mut hi) = (_mm256_setzero_ps(), _mm256_setzero_ps());
         let mut chunks = x.chunks_exact_mut(LANES);
         for c in &mut chunks {
-            let a = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), m));
-            let b = exp8(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr().add(8)), m));
+            let a = exp8(_mm256_loadu_ps(c.as_ptr()), nm);
+            let b = exp8(_mm256_loadu_ps(c.as_ptr().add(8)), nm);
             _mm256_storeu_ps(c.as_mut_ptr(), a);
             _mm256_storeu_ps(c.as_mut_ptr().add(8), b);
             lo = _mm256_add_ps(lo, a);
@@ -161,7 +170,7 @@ mod simd {
         _mm256_storeu_ps(s.as_mut_ptr(), lo);
         _mm256_storeu_ps(s.as_mut_ptr().add(8), hi);
         for (i, v) in chunks.into_remainder().iter_mut().enumerate() {
-            *v = super::exp_softmax(*v - max);
+            *v = super::exp2_softmax(super::exp2_arg(*v, nmf));
             s[i] += *v;
         }
         reduce16(&s)

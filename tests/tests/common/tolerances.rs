@@ -16,8 +16,11 @@ pub const WINDOW_TIE: f32 = 1e-3;
 /// SIMD GEMM vs an f64 reference, relative to `1 + |c|`, per sqrt(k). Worst observed: 7.8e-7 (AVX2/AVX-512), 5.7e-7 (scalar).
 pub const GEMM_REL_PER_SQRT_K: f64 = 4e-5;
 
-/// exp_f32 vs libm, relative, on a 200,001-point sweep of [-87, 88]. Worst observed: 8.0e-8.
-pub const EXP_REL: f64 = 5e-7;
+/// The softmax exponential (`exp_sub_sum`) vs libm, relative, on a 200,001-point sweep of
+/// [-87, 88]: `EXP_REL + EXP_REL_PER_X · |x|` (the polynomial's 1.9e-7, plus the rounding of
+/// `x log2 e`, 2^-24 · ln 2 · |x| log2 e = 6e-8 · |x|). Worst observed: 0.85 of the bound.
+pub const EXP_REL: f64 = 4e-7;
+pub const EXP_REL_PER_X: f64 = 8e-8;
 
 /// GELU (tanh form) vs f64, absolute over 1 + |y|, same sweep / 8. Worst observed: 3.1e-7.
 pub const GELU_ABS: f64 = 2e-6;
