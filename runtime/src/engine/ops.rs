@@ -338,6 +338,23 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
                     let row = &mut g[i * k..(i + 1) * k];
                     for ky in 0..ks {
                         let iy = (oy * c.stride + ky) as isize - pad as isize;
+                        if c.stride == 1 {
+                            // A kernel row's pixels are adjacent in NHWC: one run of up to
+                            // ks · cin values, zeros where it leaves the image (the 7×7 stem
+                            // with 3 channels copies 21 values at a time, not 3).
+                            let dst = &mut row[ky * ks * cin..(ky + 1) * ks * cin];
+                            if iy < 0 || iy as usize >= h {
+                                dst.fill(X::default());
+                                continue;
+                            }
+                            let lo = pad.saturating_sub(ox).min(ks);
+                            let hi = (w + pad).saturating_sub(ox).clamp(lo, ks);
+                            dst[..lo * cin].fill(X::default());
+                            let s = (iy as usize * w + ox + lo - pad) * cin;
+                            dst[lo * cin..hi * cin].copy_from_slice(&x[s..s + (hi - lo) * cin]);
+                            dst[hi * cin..].fill(X::default());
+                            continue;
+                        }
                         for kx in 0..ks {
                             let ix = (ox * c.stride + kx) as isize - pad as isize;
                             let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
