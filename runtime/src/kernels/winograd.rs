@@ -23,6 +23,27 @@ fn sub(a: &Lanes, b: &Lanes) -> Lanes {
     std::array::from_fn(|l| a[l] - b[l])
 }
 
+/// `src` (at most 16 values) into the first lanes: a full group as a fixed-size copy (two
+/// vector moves), not a `memcpy` call of run-time length.
+#[inline(always)]
+fn copy_lanes(dst: &mut Lanes, src: &[f32]) {
+    match <&Lanes>::try_from(src) {
+        Ok(full) => *dst = *full,
+        Err(_) => dst[..src.len()].copy_from_slice(src),
+    }
+}
+
+/// The first `dst.len()` (at most 16) lanes into `dst`.
+#[inline(always)]
+fn copy_out(dst: &mut [f32], src: &Lanes) {
+    if let Ok(full) = <&mut Lanes>::try_from(&mut *dst) {
+        *full = *src;
+    } else {
+        let n = dst.len();
+        dst.copy_from_slice(&src[..n]);
+    }
+}
+
 /// `Bᵀ d B` on 16 channels: `d[r·4 + c]` is input row r, column c.
 #[inline(always)]
 fn input_tile(d: &[Lanes; 16]) -> [Lanes; 16] {
@@ -103,12 +124,12 @@ fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw
             let n = LANES.min(cin - c0);
             let mut e = [[0f32; LANES]; 16];
             for k in 0..16 {
-                e[k][..n].copy_from_slice(&d[k][c0..c0 + n]);
+                copy_lanes(&mut e[k], &d[k][c0..c0 + n]);
             }
             let out = input_tile(&e);
             for (xi, o) in out.iter().enumerate() {
                 let dst = (xi * TILES + i) * cin + c0;
-                v[dst..dst + n].copy_from_slice(&o[..n]);
+                copy_out(&mut v[dst..dst + n], o);
             }
             c0 += n;
         }
@@ -132,11 +153,11 @@ unsafe fn output_block<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, t
             let mut g = [[0f32; LANES]; 16];
             for (k, gk) in g.iter_mut().enumerate() {
                 let src = (k * TILES + i) * cout + c0;
-                gk[..n].copy_from_slice(&m[src..src + n]);
+                copy_lanes(gk, &m[src..src + n]);
             }
             let out = output_tile(&g);
             for (q, o) in out.iter().enumerate() {
-                tile[q * cout + c0..q * cout + c0 + n].copy_from_slice(&o[..n]);
+                copy_out(&mut tile[q * cout + c0..q * cout + c0 + n], o);
             }
             c0 += n;
         }
