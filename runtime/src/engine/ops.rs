@@ -14,9 +14,10 @@ pub type Stage = PerThread<Vec<f32>>;
 
 /// Rows per task for token-wise ops.
 pub const ROWS: usize = 64;
-/// Query rows per attention task and keys per tile.
+/// Query rows per attention task and keys per tile (384: the 1152 latent keys of sam's
+/// self and output cross-attention in three whole tiles; 256 left a 128-key fifth).
 pub const BQ: usize = 64;
-pub const BK: usize = 256;
+pub const BK: usize = 384;
 /// Output pixels per convolution task.
 pub const PIX: usize = 64;
 
