@@ -239,7 +239,9 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
     let blocks = nq.div_ceil(BQ);
     let optr = SyncPtr::new(out);
     th.run(heads * blocks, &|t, slot| {
-        let (h, qb) = (t / blocks, t % blocks);
+        // Query-block major: a block's query and output rows serve all heads while they
+        // are in cache (19,200-query output CA: +10%); the key/value panels stream.
+        let (h, qb) = (t % heads, t / heads);
         let (q0, rows) = (qb * BQ, BQ.min(nq - qb * BQ));
         // SAFETY: one task per slot at a time.
         let sc = unsafe { scratch.get(slot) };
