@@ -430,29 +430,40 @@ pub fn correlate_argmax<P: Elem>(
 ) {
     let t = hp.n;
     let blocks = lq.div_ceil(BQ);
+    // One task per thread, each a run of query blocks, column tile outer: a tile of the
+    // target's panels (BK × d) serves all of a task's blocks while it is in cache, instead
+    // of every block streaming the whole target (19.6 MB on sam) again. Each row's
+    // arithmetic does not depend on the split, so results do not depend on the threads.
+    let tasks = th.count().min(blocks);
     let bptr = best.as_mut_ptr() as usize;
     let mptr = maps.map(SyncPtr::new);
-    th.run(blocks, &|b, slot| {
-        let (q0, rows) = (b * BQ, BQ.min(lq - b * BQ));
-        // SAFETY: one task per slot at a time; task b owns rows q0..q0+rows of best/maps.
+    th.run(tasks, &|task, slot| {
+        let (b0, b1) = (task * blocks / tasks, (task + 1) * blocks / tasks);
+        let (r0, r1) = (b0 * BQ, (b1 * BQ).min(lq));
+        // SAFETY: one task per slot at a time; the task owns rows r0..r1 of best/maps.
         let sc = unsafe { scratch.get(slot) };
-        let best = unsafe { std::slice::from_raw_parts_mut((bptr as *mut (usize, f32)).add(q0), rows) };
+        let best = unsafe { std::slice::from_raw_parts_mut((bptr as *mut (usize, f32)).add(r0), r1 - r0) };
         best.fill((0, f32::NEG_INFINITY));
         for c0 in (0..t).step_by(BK) {
             let cn = BK.min(t - c0);
-            kern.gemm.run(rows, &q[q0 * d..], d, hp.cols(c0, cn), &mut sc.s, BK, false);
-            for (r, bst) in best.iter_mut().enumerate() {
-                let row = &sc.s[r * BK..r * BK + cn];
-                for (j, &v) in row.iter().enumerate() {
-                    if v > bst.1 {
-                        *bst = (c0 + j, v);
+            for q0 in (r0..r1).step_by(BQ) {
+                let rows = BQ.min(r1 - q0);
+                kern.gemm.run(rows, &q[q0 * d..], d, hp.cols(c0, cn), &mut sc.s, BK, false);
+                for (r, bst) in best[q0 - r0..q0 - r0 + rows].iter_mut().enumerate() {
+                    let row = &sc.s[r * BK..r * BK + cn];
+                    // The tile's maximum (SIMD); its first column only when it wins, so
+                    // the first column of the row's maximum is kept on ties.
+                    let mx = (kern.row_max)(row);
+                    if mx > bst.1 {
+                        let j = row.iter().position(|&v| v == mx).unwrap_or(0);
+                        *bst = (c0 + j, mx);
                     }
-                }
-                if let Some(mp) = &mptr {
-                    // SAFETY: row q0 + r belongs to this task.
-                    let dst = unsafe { mp.slice((q0 + r) * t + c0, cn) };
-                    for (o, &v) in dst.iter_mut().zip(row) {
-                        *o = v * scale;
+                    if let Some(mp) = &mptr {
+                        // SAFETY: row q0 + r belongs to this task.
+                        let dst = unsafe { mp.slice((q0 + r) * t + c0, cn) };
+                        for (o, &v) in dst.iter_mut().zip(row) {
+                            *o = v * scale;
+                        }
                     }
                 }
             }
