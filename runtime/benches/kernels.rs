@@ -70,8 +70,8 @@ fn attention(c: &mut Criterion) {
         g.throughput(Throughput::Elements((4 * nq * nk * d) as u64));
         // The generated kernel the engine runs for this spec (head width and score-tile
         // depth fixed), and the generic one it falls back to for a spec not compiled in.
-        if let Some(c) = sam_runtime::engine::compiled::COMPILED_F32.iter().find(|c| c.name == spec) {
-            let gen = (c.kernels)(kern.isa).attn_self;
+        if let Some(compiled) = sam_runtime::engine::compiled::COMPILED_F32.iter().find(|cs| cs.name == spec) {
+            let gen = (compiled.kernels)(kern.isa).attn_self;
             g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| gen(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
         }
         g.bench_function(BenchmarkId::new("generic", name), |b| b.iter(|| ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));

@@ -44,7 +44,7 @@ pub fn exp2_softmax(t: f32) -> f32 {
     let n = t.round_ties_even();
     let f = t - n;
     let mut p: f32 = EXP2_POLY[5];
-    for c in [EXP2_POLY[4], EXP2_POLY[3], EXP2_POLY[2], EXP2_POLY[1], EXP2_POLY[0]] {
+    for &c in EXP2_POLY[..5].iter().rev() {
         p = p.mul_add(f, c);
     }
     p * f32::from_bits(((n as i32 + 127) as u32) << 23)
@@ -100,7 +100,7 @@ mod simd {
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm512_sub_ps(t, n);
         let mut p = _mm512_set1_ps(EXP2_POLY[5]);
-        for c in [EXP2_POLY[4], EXP2_POLY[3], EXP2_POLY[2], EXP2_POLY[1], EXP2_POLY[0]] {
+        for &c in EXP2_POLY[..5].iter().rev() {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
         }
         _mm512_scalef_ps(p, n)
@@ -145,7 +145,7 @@ mod simd {
         let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm256_sub_ps(t, n);
         let mut p = _mm256_set1_ps(EXP2_POLY[5]);
-        for c in [EXP2_POLY[4], EXP2_POLY[3], EXP2_POLY[2], EXP2_POLY[1], EXP2_POLY[0]] {
+        for &c in EXP2_POLY[..5].iter().rev() {
             p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(c));
         }
         let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
