@@ -82,6 +82,44 @@ fn gemm_edge_shapes_on_every_isa() {
     }
 }
 
+/// Grouped GEMM (the convolution's in-place kernel rows): `C = Σ_g A_g · B_g` with row
+/// blocks `A_g` `gstride` apart, rows `lda` apart, against the f64 reference of the
+/// gathered matrix. Shapes: the 7×7 stem's 7 groups of 21, 3×3 kernel rows of 192, groups
+/// longer than one K block (300 > 256, split in pieces), several groups per K block with a
+/// remainder (5 groups of 100), tails of the tile, overlapping rows (lda < kg, as in a
+/// stride-1 convolution).
+#[test]
+fn grouped_gemm_edge_shapes_on_every_isa() {
+    let shapes = [(64, 64, 7, 21, 3), (13, 64, 3, 192, 128), (5, 33, 2, 300, 301), (29, 40, 5, 100, 7), (1, 1, 1, 1, 1), (12, 32, 4, 9, 9)];
+    for isa in Isa::available() {
+        let g = isa.kernels().unwrap().gemm;
+        let mut worst = 0f64;
+        for (i, &(m, n, groups, kg, lda)) in shapes.iter().enumerate() {
+            let gstride = m * lda + kg + 5;
+            let a = random((m - 1) * lda + (groups - 1) * gstride + kg, i as u64);
+            let k = groups * kg;
+            let b = random(k * n, i as u64 + 100);
+            let mut packed = vec![f32::NAN; packed_len(k, n, g.nr)];
+            pack_b(&mut packed, &b, k, n, n, g.nr);
+            let gathered: Vec<f32> = (0..m * k).map(|x| { let (r, kk) = (x / k, x % k); a[r * lda + (kk / kg) * gstride + kk % kg] }).collect();
+            let want = reference(m, n, k, &gathered, &b);
+            let ldc = n + 2;
+            let mut c = vec![7.0f32; m * ldc];
+            g.run_grouped(m, &a, lda, groups, kg, gstride, Panels::new(&packed, k, n, g.nr), &mut c, ldc, false);
+            let scale = (k as f64).sqrt().max(1.0);
+            for r in 0..m {
+                for j in 0..n {
+                    let (got, w) = (c[r * ldc + j] as f64, want[r * n + j]);
+                    worst = worst.max((got - w).abs() / (1.0 + w.abs()) / scale);
+                    assert!((got - w).abs() <= GEMM_REL_PER_SQRT_K * scale * (1.0 + w.abs()), "{isa:?} grouped {m}x{n} {groups}x{kg} at ({r},{j}): {got} vs {w}");
+                }
+                assert!(c[r * ldc + n..r * ldc + ldc].iter().all(|&v| v == 7.0), "{isa:?} wrote past n");
+            }
+        }
+        eprintln!("{isa:?}: worst grouped GEMM error {worst:.2e} (relative to 1+|c|, per sqrt(k))");
+    }
+}
+
 #[test]
 fn exp_and_gelu_worst_errors_on_a_sweep() {
     let oracle = Isa::Scalar.kernels().unwrap();

@@ -90,8 +90,9 @@ proptest! {
 
     #[test]
     fn convolutions_match_candle(cin in 1usize..20, cout in 1usize..40, k in prop::sample::select(vec![1usize, 3, 5, 7]), stride in 1usize..3,
-                                 h in 1usize..6, w in 1usize..6, relu in any::<bool>(), seed in any::<u64>()) {
-        // Even sides (the spec guarantees divisibility by the strides).
+                                 h in 1usize..6, w in 1usize..40, relu in any::<bool>(), seed in any::<u64>()) {
+        // Even sides (the spec guarantees divisibility by the strides); rows up to 156 wide
+        // span several of the convolution's pixel tasks, with left and right borders.
         let (h, w) = (h * 4, w * 4);
         let mut rng = SplitMix::new(seed);
         let x = rand(cin * h * w, &mut rng, 1.0);

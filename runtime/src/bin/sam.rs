@@ -351,7 +351,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 /// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
 fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
     let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn)?;
-    let queries = a.queries.as_ref().map(|q| read_queries(q)).transpose()?;
+    let queries = a.queries.as_ref().map(read_queries).transpose()?;
     let start = std::time::Instant::now();
     let res = match &queries {
         Some(q) => m.match_points(src, tgt, q),

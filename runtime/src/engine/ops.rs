@@ -295,9 +295,12 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
     });
 }
 
-/// Convolution (BatchNorm folded) + optional residual + ReLU, NHWC, as an implicit GEMM:
-/// each task gathers the patches of `PIX` output pixels into a per-thread block (widened to
-/// f32) and runs one GEMM on it; the whole-image im2col never exists.
+/// Convolution (BatchNorm folded) + optional residual + ReLU, NHWC, as an implicit GEMM
+/// over tasks of up to `PIX` output pixels of one output row; the whole-image im2col never
+/// exists. With an f32 input, a kernel row of the task's pixels is read in place (one
+/// contiguous run per pixel, `stride · cin` apart: a grouped GEMM over the kernel rows that
+/// fall inside the image); only pixels whose window leaves the image at the left or right
+/// are gathered, with zeros. A half input is gathered, then widened.
 #[allow(clippy::too_many_arguments)]
 pub fn conv<W: Elem, X: Elem, Y: Elem>(
     kern: &Kernels,
@@ -317,98 +320,93 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
         }
     }
     let (ho, wo) = (h / c.stride, w / c.stride);
-    let (k, cin, cout, ks) = (c.lin.k, c.cin, c.cout, c.kernel);
+    let (k, cin, cout, ks, st) = (c.lin.k, c.cin, c.cout, c.kernel, c.stride);
     let pad = ks / 2;
-    let npx = ho * wo;
-    let direct = ks == 1 && c.stride == 1 && X::IS_F32;
+    let kg = ks * cin;
+    // Output columns whose window stays inside the image horizontally.
+    let (in_lo, in_hi) = ((pad.div_ceil(st)).min(wo), if w + pad >= ks { ((w + pad - ks) / st + 1).min(wo) } else { 0 });
+    let segs = wo.div_ceil(PIX);
     let yp = SyncPtr::new(y);
-    th.run(npx.div_ceil(PIX), &|t, slot| {
-        let (p0, p1) = (t * PIX, ((t + 1) * PIX).min(npx));
-        let n = p1 - p0;
-        // SAFETY: task t owns output pixels p0..p1; one task per slot at a time.
+    th.run(ho * segs, &|t, slot| {
+        let (oy, x0) = (t / segs, (t % segs) * PIX);
+        let n = PIX.min(wo - x0);
+        let p0 = oy * wo + x0;
+        // SAFETY: task t owns output pixels p0..p0+n; one task per slot at a time.
         let yt = unsafe { yp.slice(p0 * cout, n * cout) };
         let buf = unsafe { scratch.get(slot) };
         let (patches, rest) = buf.split_at_mut(PIX * k);
         let (gathered, rest) = rest.split_at_mut(PIX * k);
         let (tile, resbuf) = rest.split_at_mut(PIX * cout);
-        let a: &[f32] = match (direct, X::as_f32(x)) {
-            (true, Some(xf)) => &xf[p0 * cin..p1 * cin],
-            _ => {
-                // Gather in the storage type, then widen the block in one call.
-                let g: &mut [X] = if X::IS_F32 { view_as(patches, n * k) } else { view_as(gathered, n * k) };
-                for (i, p) in (p0..p1).enumerate() {
-                    let (oy, ox) = (p / wo, p % wo);
-                    let row = &mut g[i * k..(i + 1) * k];
-                    for ky in 0..ks {
-                        let iy = (oy * c.stride + ky) as isize - pad as isize;
-                        if c.stride == 1 {
-                            // A kernel row's pixels are adjacent in NHWC: one run of up to
-                            // ks · cin values, zeros where it leaves the image (the 7×7 stem
-                            // with 3 channels copies 21 values at a time, not 3).
-                            let dst = &mut row[ky * ks * cin..(ky + 1) * ks * cin];
-                            if iy < 0 || iy as usize >= h {
-                                dst.fill(X::default());
-                                continue;
-                            }
-                            let lo = pad.saturating_sub(ox).min(ks);
-                            let hi = (w + pad).saturating_sub(ox).clamp(lo, ks);
-                            dst[..lo * cin].fill(X::default());
-                            let s = (iy as usize * w + ox + lo - pad) * cin;
-                            dst[lo * cin..hi * cin].copy_from_slice(&x[s..s + (hi - lo) * cin]);
-                            dst[hi * cin..].fill(X::default());
-                            continue;
-                        }
-                        for kx in 0..ks {
-                            let ix = (ox * c.stride + kx) as isize - pad as isize;
-                            let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
-                            if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
-                                dst.fill(X::default());
-                            } else {
-                                let s = (iy as usize * w + ix as usize) * cin;
-                                dst.copy_from_slice(&x[s..s + cin]);
-                            }
+        // Kernel rows inside the image.
+        let iy0 = (oy * st) as isize - pad as isize;
+        let (ky0, ky1) = ((-iy0).max(0) as usize, ((h as isize - iy0).max(0) as usize).min(ks));
+        // The task's in-place columns i0..i1 (f32 input only); the rest are gathered.
+        let (i0, i1) = match X::as_f32(x) {
+            Some(_) => (in_lo.clamp(x0, x0 + n) - x0, in_hi.clamp(in_lo.clamp(x0, x0 + n), x0 + n) - x0),
+            None => (0, 0),
+        };
+        // Gathers the patches of columns x0+a..x0+b into `patches` (widened to f32).
+        let gather = |a: usize, b: usize, patches: &mut [f32], gathered: &mut [f32]| {
+            let nb = b - a;
+            let g: &mut [X] = if X::IS_F32 { view_as(patches, nb * k) } else { view_as(gathered, nb * k) };
+            for (i, ox) in (x0 + a..x0 + b).enumerate() {
+                let row = &mut g[i * k..(i + 1) * k];
+                for ky in 0..ks {
+                    let iy = (oy * st + ky) as isize - pad as isize;
+                    for kx in 0..ks {
+                        let ix = (ox * st + kx) as isize - pad as isize;
+                        let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
+                        if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
+                            dst.fill(X::default());
+                        } else {
+                            let s = (iy as usize * w + ix as usize) * cin;
+                            dst.copy_from_slice(&x[s..s + cin]);
                         }
                     }
                 }
-                if !X::IS_F32 {
-                    X::load(kern, &view_as::<X>(gathered, n * k)[..], &mut patches[..n * k]);
-                }
-                &patches[..n * k]
+            }
+            if !X::IS_F32 {
+                X::load(kern, &view_as::<X>(gathered, nb * k)[..], &mut patches[..nb * k]);
             }
         };
-        let res = residual.map(|r| read(kern, &r[p0 * cout..p1 * cout], resbuf));
-        let epilogue = |out: &mut [f32]| {
-            for (i, row) in out.chunks_exact_mut(cout).enumerate() {
-                for (v, b) in row.iter_mut().zip(&c.lin.bias) {
+        let res = residual.map(|r| read(kern, &r[p0 * cout..(p0 + n) * cout], resbuf));
+        let half_out = Y::as_f32_mut(yt).is_none();
+        let out: &mut [f32] = match Y::as_f32_mut(yt) {
+            Some(yf) => yf,
+            None => &mut tile[..n * cout],
+        };
+        let pan = c.lin.panels();
+        for (a, b) in [(0, i0), (i1, n)] {
+            if b > a {
+                gather(a, b, patches, gathered);
+                kern.gemm.run(b - a, &patches[..(b - a) * k], k, pan, &mut out[a * cout..], cout, false);
+            }
+        }
+        if i1 > i0 {
+            let xf = X::as_f32(x).expect("in-place columns need an f32 input");
+            let base = ((iy0 + ky0 as isize) as usize * w + (x0 + i0) * st - pad) * cin;
+            let groups = ky1 - ky0;
+            kern.gemm.run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
+        }
+        for (i, row) in out.chunks_exact_mut(cout).enumerate() {
+            for (v, b) in row.iter_mut().zip(&c.lin.bias) {
+                *v += b;
+            }
+            if let Some(r) = res {
+                for (v, b) in row.iter_mut().zip(&r[i * cout..(i + 1) * cout]) {
                     *v += b;
                 }
-                if let Some(r) = res {
-                    for (v, b) in row.iter_mut().zip(&r[i * cout..(i + 1) * cout]) {
-                        *v += b;
-                    }
-                }
-                if relu {
-                    row.iter_mut().for_each(|v| *v = v.max(0.0));
-                }
             }
-        };
-        match Y::as_f32_mut(yt) {
-            Some(yf) => {
-                kern.gemm.run(n, a, k, c.lin.panels(), yf, cout, false);
-                epilogue(yf);
+            if relu {
+                row.iter_mut().for_each(|v| *v = v.max(0.0));
             }
-            None => {
-                let tile = &mut tile[..n * cout];
-                kern.gemm.run(n, a, k, c.lin.panels(), tile, cout, false);
-                epilogue(tile);
-                Y::store(kern, tile, yt);
-            }
+        }
+        if half_out {
+            Y::store(kern, &tile[..n * cout], yt);
         }
     });
 }
 
-/// Scratch floats a convolution task needs: patches (widened and gathered), an output
-/// tile and the residual block.
 pub fn conv_scratch<W: Elem>(c: &Conv<W>) -> usize {
     (PIX * (2 * c.lin.k + 2 * c.cout)).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
 }

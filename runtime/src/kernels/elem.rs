@@ -35,6 +35,12 @@ pub trait Elem: Copy + Default + Send + Sync + PartialEq + std::fmt::Debug + 'st
     /// As [`super::micro::scalar::kernel`].
     #[allow(clippy::too_many_arguments)]
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const Self, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool);
+    /// The grouped tile on a panel of this type.
+    ///
+    /// # Safety
+    /// As [`super::micro::scalar::kernel_g`].
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn micro_g(g: &Gemm, groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const Self, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool);
     /// `dst = src` widened, with the GEMM's converter (the GEMM has no kernel table).
     fn widen(g: &Gemm, src: &[Self], dst: &mut [f32]);
     /// The Winograd transforms reading / writing this type.
@@ -70,6 +76,10 @@ impl Elem for f32 {
     #[inline(always)]
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         (g.kernel)(k, a, lda, p, c, ldc, rows, cols, acc)
+    }
+    #[inline(always)]
+    unsafe fn micro_g(g: &Gemm, groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        (g.kernel_g)(groups, k, a, lda, gstride, p, c, ldc, rows, cols, acc)
     }
     #[inline(always)]
     fn widen(_: &Gemm, src: &[f32], dst: &mut [f32]) {
@@ -110,6 +120,10 @@ impl Elem for f16 {
     #[inline(always)]
     unsafe fn micro(g: &Gemm, k: usize, a: *const f32, lda: usize, p: *const f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         (g.kernel_h)(k, a, lda, p, c, ldc, rows, cols, acc)
+    }
+    #[inline(always)]
+    unsafe fn micro_g(g: &Gemm, groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        (g.kernel_gh)(groups, k, a, lda, gstride, p, c, ldc, rows, cols, acc)
     }
     #[inline(always)]
     fn widen(g: &Gemm, src: &[f16], dst: &mut [f32]) {

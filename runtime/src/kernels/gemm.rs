@@ -2,7 +2,7 @@
 //! panels of NR columns (weights once at load, activations into arena buffers).
 
 use super::elem::Elem;
-use super::micro::{MicroFn, MicroFnH};
+use super::micro::{MicroFn, MicroFnH, MicroGFn, MicroGFnH};
 use super::Isa;
 
 /// The microkernel of one ISA and its tile.
@@ -14,6 +14,9 @@ pub struct Gemm {
     pub kernel: MicroFn,
     /// The same tile on half panels.
     pub kernel_h: MicroFnH,
+    /// Grouped tiles (f32 and half panels): depth groups read from strided row blocks.
+    pub kernel_g: MicroGFn,
+    pub kernel_gh: MicroGFnH,
     /// Half to f32 conversion (widening panels used by many row tiles).
     pub h2f: super::elem::H2F,
 }
@@ -151,6 +154,58 @@ impl Gemm {
                     }
                 }
             }
+        }
+    }
+}
+
+impl Gemm {
+    /// `c[m × n] (+)= Σ_g a_g[m × kg] · b[g·kg..(g+1)·kg]` with `a_g` starting `g · gstride`
+    /// after `a`: an implicit-GEMM convolution reading its kernel rows in place (a kernel
+    /// row of an NHWC image is one contiguous run, `lda` apart from pixel to pixel). One
+    /// microkernel call per tile covers every group, so the tile stays in registers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_grouped<B: Elem>(&self, m: usize, a: &[f32], lda: usize, groups: usize, kg: usize, gstride: usize, b: Panels<B>, c: &mut [f32], ldc: usize, acc: bool) {
+        let (n, nr) = (b.n, self.nr);
+        assert_eq!(b.nr, nr, "panels packed for another kernel");
+        assert_eq!(b.k, groups * kg, "panel depth");
+        if m == 0 || n == 0 {
+            return;
+        }
+        if groups == 0 || kg == 0 {
+            if !acc {
+                for r in 0..m {
+                    c[r * ldc..r * ldc + n].fill(0.0);
+                }
+            }
+            return;
+        }
+        assert!(a.len() >= (m - 1) * lda + (groups - 1) * gstride + kg && c.len() >= (m - 1) * ldc + n, "gemm operands too short");
+        assert!(b.stride >= b.k * nr && b.data.len() >= (n.div_ceil(nr) - 1) * b.stride + b.k * nr, "panels too short");
+        // Depth blocks of at most KC (whole groups, or pieces of one long group), so that a
+        // panel block stays in L1 while the row tiles stream (3×3 stride-2 64→64: 174-194
+        // → 196-203 GFLOP/s in alternating runs).
+        let (gb, piece) = if kg <= KC { ((KC / kg).max(1), kg) } else { (1, KC) };
+        let mut g = 0;
+        while g < groups {
+            let (ng, pieces) = if kg <= KC { (gb.min(groups - g), 1) } else { (1, kg.div_ceil(piece)) };
+            for j in 0..pieces {
+                let kk = if kg <= KC { kg } else { piece.min(kg - j * piece) };
+                let (a0, k0) = (g * gstride + j * piece, g * kg + j * piece);
+                let accumulate = acc || g > 0 || j > 0;
+                for p in 0..n.div_ceil(nr) {
+                    let cols = nr.min(n - p * nr);
+                    let panel = &b.data[p * b.stride + k0 * nr..];
+                    let mut r = 0;
+                    while r < m {
+                        let rows = self.mr.min(m - r);
+                        // SAFETY: the asserts above bound every row, group, column and panel
+                        // read and written; the kernel matches the CPU.
+                        unsafe { B::micro_g(self, ng, kk, a.as_ptr().add(r * lda + a0), lda, gstride, panel.as_ptr(), c.as_mut_ptr().add(r * ldc + p * nr), ldc, rows, cols, accumulate) };
+                        r += rows;
+                    }
+                }
+            }
+            g += ng;
         }
     }
 }

@@ -7,6 +7,11 @@
 pub type MicroFn = unsafe fn(usize, *const f32, usize, *const f32, *mut f32, usize, usize, usize, bool);
 /// The same on a panel stored as half (widened to f32 as it is loaded; f32 accumulation).
 pub type MicroFnH = unsafe fn(usize, *const f32, usize, *const f16, *mut f32, usize, usize, usize, bool);
+/// Grouped: `C (+)= Σ_g A_g · P_g` over `groups` depth groups of `k`, `A_g = a + g·gstride`
+/// and `P_g` the panel's rows `g·k..(g+1)·k`: `(groups, k, a, lda, gstride, panel, c, ldc,
+/// rows, cols, accumulate)`. A convolution's kernel rows read in place from the image.
+pub type MicroGFn = unsafe fn(usize, usize, *const f32, usize, usize, *const f32, *mut f32, usize, usize, usize, bool);
+pub type MicroGFnH = unsafe fn(usize, usize, *const f32, usize, usize, *const f16, *mut f32, usize, usize, usize, bool);
 
 use half::f16;
 
@@ -18,24 +23,35 @@ macro_rules! entry_points {
         /// `a` holds `rows` rows of `k` values at stride `lda`, `p` holds `k * NR` values,
         /// `c` holds `rows` rows of `cols` values at stride `ldc`, and the CPU runs this ISA.
         pub unsafe fn kernel(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-            $dispatch::<0, false>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+            $dispatch::<0, false>(1, k, a, lda, 0, p as *const u8, c, ldc, rows, cols, acc)
         }
         /// # Safety
         /// As [`kernel`].
         pub unsafe fn kernel_k<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
             debug_assert!(K == 0 || k == K);
-            $dispatch::<K, false>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+            $dispatch::<K, false>(1, k, a, lda, 0, p as *const u8, c, ldc, rows, cols, acc)
         }
         /// # Safety
         /// As [`kernel`], `p` holding half values.
         pub unsafe fn kernel_h(k: usize, a: *const f32, lda: usize, p: *const super::f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
-            $dispatch::<0, true>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+            $dispatch::<0, true>(1, k, a, lda, 0, p as *const u8, c, ldc, rows, cols, acc)
         }
         /// # Safety
         /// As [`kernel_h`].
         pub unsafe fn kernel_hk<const K: usize>(k: usize, a: *const f32, lda: usize, p: *const super::f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
             debug_assert!(K == 0 || k == K);
-            $dispatch::<K, true>(k, a, lda, p as *const u8, c, ldc, rows, cols, acc)
+            $dispatch::<K, true>(1, k, a, lda, 0, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel`] for each of the `groups` row blocks `a + g·gstride` and panel rows
+        /// `g·k..(g+1)·k`.
+        pub unsafe fn kernel_g(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            $dispatch::<0, false>(groups, k, a, lda, gstride, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel_g`], `p` holding half values.
+        pub unsafe fn kernel_gh(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const super::f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            $dispatch::<0, true>(groups, k, a, lda, gstride, p as *const u8, c, ldc, rows, cols, acc)
         }
     };
 }
@@ -48,18 +64,21 @@ pub mod scalar {
     entry_points!(dispatch);
 
     #[allow(clippy::too_many_arguments)]
-    unsafe fn dispatch<const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+    unsafe fn dispatch<const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         let k = if K > 0 { K } else { k };
         let mut t = [[0f32; NR]; MR];
-        for kk in 0..k {
-            let mut b = [0f32; NR];
-            for (j, v) in b.iter_mut().enumerate() {
-                *v = if H { (*(p as *const super::f16).add(kk * NR + j)).to_f32_const() } else { *(p as *const f32).add(kk * NR + j) };
-            }
-            for (r, row) in t.iter_mut().enumerate().take(rows) {
-                let av = *a.add(r * lda + kk);
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v += av * b[j];
+        for g in 0..groups {
+            let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
+            for kk in 0..k {
+                let mut b = [0f32; NR];
+                for (j, v) in b.iter_mut().enumerate() {
+                    *v = if H { (*(p as *const super::f16).add(kk * NR + j)).to_f32_const() } else { *(p as *const f32).add(kk * NR + j) };
+                }
+                for (r, row) in t.iter_mut().enumerate().take(rows) {
+                    let av = *a.add(r * lda + kk);
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v += av * b[j];
+                    }
                 }
             }
         }
@@ -81,23 +100,26 @@ pub mod avx2 {
 
     #[target_feature(enable = "avx2,fma,f16c")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize, const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+    unsafe fn tile<const R: usize, const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
         // K > 0 fixes the depth at compile time (the generated, specialised kernels); H:
         // the panel holds half values, widened as they are loaded.
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm256_setzero_ps(); 2]; R];
-        for kk in 0..k {
-            let (b0, b1) = if H {
-                let h = p as *const u16;
-                (_mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR) as *const __m128i)), _mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR + 8) as *const __m128i)))
-            } else {
-                let f = p as *const f32;
-                (_mm256_loadu_ps(f.add(kk * NR)), _mm256_loadu_ps(f.add(kk * NR + 8)))
-            };
-            for (r, row) in t.iter_mut().enumerate() {
-                let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
-                row[0] = _mm256_fmadd_ps(av, b0, row[0]);
-                row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+        for g in 0..groups {
+            let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
+            for kk in 0..k {
+                let (b0, b1) = if H {
+                    let h = p as *const u16;
+                    (_mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR) as *const __m128i)), _mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR + 8) as *const __m128i)))
+                } else {
+                    let f = p as *const f32;
+                    (_mm256_loadu_ps(f.add(kk * NR)), _mm256_loadu_ps(f.add(kk * NR + 8)))
+                };
+                for (r, row) in t.iter_mut().enumerate() {
+                    let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                    row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+                    row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+                }
             }
         }
         for (r, row) in t.iter().enumerate() {
@@ -124,14 +146,14 @@ pub mod avx2 {
     entry_points!(dispatch);
 
     #[allow(clippy::too_many_arguments)]
-    unsafe fn dispatch<const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+    unsafe fn dispatch<const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         match rows {
-            6 => tile::<6, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            5 => tile::<5, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            4 => tile::<4, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            3 => tile::<3, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            2 => tile::<2, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            1 => tile::<1, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            6 => tile::<6, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            5 => tile::<5, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            4 => tile::<4, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            3 => tile::<3, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            2 => tile::<2, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            1 => tile::<1, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
             _ => {}
         }
     }
@@ -141,28 +163,33 @@ pub mod avx2 {
 pub mod avx512 {
     use core::arch::x86_64::*;
 
-    pub const MR: usize = 8;
+    // 12 × 32: 24 accumulators of the 32 registers (two hold the panel row, one the
+    // broadcast), 14 loads per 24 FMAs (8 × 32: 10 per 16).
+    pub const MR: usize = 12;
     pub const NR: usize = 32;
 
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize, const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+    unsafe fn tile<const R: usize, const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
         // K > 0 fixes the depth at compile time (the generated, specialised kernels); H:
         // the panel holds half values, widened as they are loaded.
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm512_setzero_ps(); 2]; R];
-        for kk in 0..k {
-            let (b0, b1) = if H {
-                let h = p as *const u16;
-                (_mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR) as *const __m256i)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR + 16) as *const __m256i)))
-            } else {
-                let f = p as *const f32;
-                (_mm512_loadu_ps(f.add(kk * NR)), _mm512_loadu_ps(f.add(kk * NR + 16)))
-            };
-            for (r, row) in t.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*a.add(r * lda + kk));
-                row[0] = _mm512_fmadd_ps(av, b0, row[0]);
-                row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+        for g in 0..groups {
+            let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
+            for kk in 0..k {
+                let (b0, b1) = if H {
+                    let h = p as *const u16;
+                    (_mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR) as *const __m256i)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR + 16) as *const __m256i)))
+                } else {
+                    let f = p as *const f32;
+                    (_mm512_loadu_ps(f.add(kk * NR)), _mm512_loadu_ps(f.add(kk * NR + 16)))
+                };
+                for (r, row) in t.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*a.add(r * lda + kk));
+                    row[0] = _mm512_fmadd_ps(av, b0, row[0]);
+                    row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+                }
             }
         }
         let m0: __mmask16 = if cols >= 16 { 0xffff } else { ((1u32 << cols) - 1) as u16 };
@@ -182,16 +209,20 @@ pub mod avx512 {
     entry_points!(dispatch);
 
     #[allow(clippy::too_many_arguments)]
-    unsafe fn dispatch<const K: usize, const H: bool>(k: usize, a: *const f32, lda: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+    unsafe fn dispatch<const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         match rows {
-            8 => tile::<8, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            7 => tile::<7, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            6 => tile::<6, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            5 => tile::<5, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            4 => tile::<4, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            3 => tile::<3, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            2 => tile::<2, K, H>(k, a, lda, p, c, ldc, cols, acc),
-            1 => tile::<1, K, H>(k, a, lda, p, c, ldc, cols, acc),
+            12 => tile::<12, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            11 => tile::<11, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            10 => tile::<10, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            9 => tile::<9, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            8 => tile::<8, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            7 => tile::<7, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            6 => tile::<6, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            5 => tile::<5, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            4 => tile::<4, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            3 => tile::<3, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            2 => tile::<2, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            1 => tile::<1, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
             _ => {}
         }
     }

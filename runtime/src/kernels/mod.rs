@@ -59,7 +59,7 @@ impl Isa {
         Some(match self {
             Isa::Scalar => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, h2f: elem::h2f__scalar },
+                gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, kernel_g: micro::scalar::kernel_g, kernel_gh: micro::scalar::kernel_gh, h2f: elem::h2f__scalar },
                 f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
                 row_max: e::row_max_f32__scalar,
@@ -73,7 +73,7 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, h2f: elem::h2f__avx2 },
+                gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, kernel_g: micro::avx2::kernel_g, kernel_gh: micro::avx2::kernel_gh, h2f: elem::h2f__avx2 },
                 f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
                 row_max: e::row_max_f32__avx2,
@@ -87,7 +87,7 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => Kernels {
                 isa: self,
-                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, h2f: elem::h2f__avx512 },
+                gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, kernel_g: micro::avx512::kernel_g, kernel_gh: micro::avx512::kernel_gh, h2f: elem::h2f__avx512 },
                 f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
                 row_max: e::row_max_f32__avx512,
