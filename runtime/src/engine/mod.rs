@@ -142,6 +142,8 @@ pub struct Workspace<E = f32> {
     img: Vec<f32>,
     cnn: [Vec<E>; 4],
     lat: Vec<E>,
+    /// FPN sums of the coarser resolutions (the finest sum is the output itself).
+    levels: Vec<Vec<E>>,
     pe: [Vec<f32>; 2],
     x: Vec<f32>,
     q: Vec<f32>,
@@ -165,7 +167,7 @@ pub struct Workspace<E = f32> {
 impl<E: Elem> Workspace<E> {
     /// Bytes of the buffers' capacity (activations; the engine's weights are not counted).
     pub fn bytes(&self) -> usize {
-        let e: usize = self.cnn.iter().chain([&self.lat, &self.tk, &self.tv, &self.tq, &self.hp]).map(|v| v.capacity()).sum();
+        let e: usize = self.cnn.iter().chain(&self.levels).chain([&self.lat, &self.tk, &self.tv, &self.tq, &self.hp]).map(|v| v.capacity()).sum();
         let f: usize = [&self.img, &self.pe[0], &self.pe[1], &self.x, &self.q, &self.k, &self.v, &self.att, &self.tmp, &self.kp, &self.vp]
             .iter()
             .map(|v| v.capacity())
@@ -251,6 +253,7 @@ impl<E: Elem> Engine<E> {
         let (d, f) = (self.spec.d_model(), self.spec.latent.mlp_hidden);
         let mut conv = 0;
         let mut widest = d;
+        let mut coarse_levels = 0;
         let mut cnns = vec![&self.model.backbone];
         if let Some((c, _)) = &self.model.refinement {
             cnns.push(c);
@@ -270,6 +273,10 @@ impl<E: Elem> Engine<E> {
                 }
             }
             widest = cnn.taps.iter().fold(widest, |m, &(c, _)| m.max(c));
+            // Distinct strides above 1 (each stage's stride is 1 or 2: they only grow).
+            let mut strides: Vec<usize> = cnn.taps.iter().map(|&(_, s)| s).filter(|&s| s > 1).collect();
+            strides.dedup();
+            coarse_levels = coarse_levels.max(strides.len());
         }
         let lin = self.model.widest_linear();
         // Linear staging and the output cross-attention's fused tail; or FPN adds;
@@ -279,6 +286,7 @@ impl<E: Elem> Engine<E> {
             img: vec![],
             cnn: Default::default(),
             lat: vec![],
+            levels: vec![vec![]; coarse_levels],
             pe: Default::default(),
             x: vec![],
             q: vec![],
@@ -391,7 +399,6 @@ impl<E: Elem> Engine<E> {
             let (w, h, c) = (out.width, out.height, self.spec.input.color.channels());
             let fc = self.spec.refinement.fpn_channels;
             ensure(&mut out.refine, w * h * fc);
-            out.refine[..w * h * fc].fill(E::default());
             self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
         }
     }
@@ -414,7 +421,12 @@ impl<E: Elem> Engine<E> {
         for b in ws.cnn.iter_mut() {
             ensure(b, max_px_c);
         }
-        let Workspace { img, cnn: bufs, lat, conv: scratch, stage, .. } = ws;
+        let Workspace { img, cnn: bufs, lat, levels: lvl, conv: scratch, stage, .. } = ws;
+        // FPN: the coarse resolutions met so far, (stride, (height, width)), in order.
+        // (At most 32: a 33rd stride-2 resolution would be narrower than any image.)
+        let mut levels = [(0usize, (0usize, 0usize)); 32];
+        let mut nl = 0;
+        let mut full_written = false;
         let [cur, t1, ds, nxt] = bufs;
         let direct_first = matches!(cnn.layers.first(), Some(Layer::Conv(_)));
         if !direct_first {
@@ -452,11 +464,54 @@ impl<E: Elem> Engine<E> {
                 }
             }
             if let Some((laterals, out)) = fpn.as_mut() {
+                // Each stage's lateral goes into the sum of its resolution (the first one
+                // there writes it); the sums are merged coarse to fine at the end, so the
+                // full-resolution sum is written once and updated once, not once per stage.
                 let l = &laterals[i];
-                let stride = h / ch;
-                ensure(lat, ch * cw * l.n);
-                ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n, stage);
-                ops::add_upsampled(k, th, &mut out[..h * w * l.n], h, w, l.n, lat, stride, stage);
+                let st = h / ch;
+                let level = if st == 1 { None } else { Some(levels[..nl].iter().position(|&(s, _)| s == st).unwrap_or(nl)) };
+                let n = ch * cw * l.n;
+                let fresh = match level {
+                    None => !full_written,
+                    Some(j) => j == nl,
+                };
+                if let Some(j) = level {
+                    if fresh {
+                        levels[j] = (st, (ch, cw));
+                        nl += 1;
+                    }
+                }
+                let dst: &mut [E] = match level {
+                    None => {
+                        full_written = true;
+                        &mut out[..n]
+                    }
+                    Some(j) => {
+                        ensure(&mut lvl[j], n);
+                        &mut lvl[j][..n]
+                    }
+                };
+                if fresh {
+                    ops::linear(k, th, l, cur, l.k, ch * cw, dst, l.n, stage);
+                } else {
+                    ensure(lat, n);
+                    ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n, stage);
+                    ops::add_upsampled(k, th, dst, ch, cw, l.n, lat, 1, stage);
+                }
+            }
+        }
+        if let Some((laterals, out)) = fpn {
+            let fc = laterals[0].n;
+            for j in (1..nl).rev() {
+                let ((sf, (hf, wf)), (sc, _)) = (levels[j - 1], levels[j]);
+                let (fine, coarse) = lvl.split_at_mut(j);
+                ops::add_upsampled(k, th, &mut fine[j - 1][..hf * wf * fc], hf, wf, fc, &coarse[0], sc / sf, stage);
+            }
+            if let Some(&(s0, _)) = levels[..nl].first() {
+                if !full_written {
+                    out[..h * w * fc].fill(E::default());
+                }
+                ops::add_upsampled(k, th, &mut out[..h * w * fc], h, w, fc, &lvl[0], s0, stage);
             }
         }
     }
