@@ -18,6 +18,10 @@ pub const ROWS: usize = 64;
 /// self and output cross-attention in three whole tiles; 256 left a 128-key fifth).
 pub const BQ: usize = 64;
 pub const BK: usize = 384;
+/// Query blocks per attention task: each key/value tile serves all of them while it is in
+/// L2 (sam's input cross-attention streams 4.9 MB of keys and values per head: from L3
+/// once per block before).
+pub const GQ: usize = 4;
 /// Output pixels per convolution task.
 pub const PIX: usize = 64;
 
@@ -163,7 +167,8 @@ pub struct AttnScratch {
 
 impl AttnScratch {
     pub fn new(dh: usize) -> Self {
-        AttnScratch { s: vec![0.0; BQ * BK], o: vec![0.0; BQ * dh], m: vec![0.0; BQ], l: vec![0.0; BQ], qb: vec![0.0; BQ * dh], ob: vec![0.0; dh] }
+        let rows = GQ * BQ;
+        AttnScratch { s: vec![0.0; BQ * BK], o: vec![0.0; rows * dh], m: vec![0.0; rows], l: vec![0.0; rows], qb: vec![0.0; rows * dh], ob: vec![0.0; dh] }
     }
 }
 
@@ -236,56 +241,60 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
     let (dh, nr) = (head_dim.get(), kern.gemm.nr);
     assert_eq!(dh * heads, d, "head width");
     let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
-    let blocks = nq.div_ceil(BQ);
+    let groups = nq.div_ceil(BQ * GQ);
     let optr = SyncPtr::new(out);
-    th.run(heads * blocks, &|t, slot| {
-        // Query-block major: a block's query and output rows serve all heads while they
-        // are in cache (19,200-query output CA: +10%); the key/value panels stream.
-        let (h, qb) = (t % heads, t / heads);
-        let (q0, rows) = (qb * BQ, BQ.min(nq - qb * BQ));
+    th.run(heads * groups, &|t, slot| {
+        // Query-group major: a group's query and output rows serve all heads while they
+        // are in cache (19,200-query output CA: +10%); within a task, each key/value tile
+        // serves the group's blocks in turn. A row's arithmetic is the same either way.
+        let (h, g) = (t % heads, t / heads);
+        let (g0, grows) = (g * GQ * BQ, (GQ * BQ).min(nq - g * GQ * BQ));
         // SAFETY: one task per slot at a time.
         let sc = unsafe { scratch.get(slot) };
         let AttnScratch { s, o, m, l, qb, ob } = sc;
         let (qa, lda): (&[f32], usize) = match Q::as_f32(q) {
-            Some(qf) => (&qf[q0 * d + h * dh..], d),
+            Some(qf) => (&qf[g0 * d + h * dh..], d),
             None => {
-                for r in 0..rows {
-                    let src = (q0 + r) * d + h * dh;
+                for r in 0..grows {
+                    let src = (g0 + r) * d + h * dh;
                     Q::load(kern, &q[src..src + dh], &mut qb[r * dh..(r + 1) * dh]);
                 }
                 (&qb[..], dh)
             }
         };
-        m.fill(f32::NEG_INFINITY);
-        l.fill(0.0);
-        o.fill(0.0);
+        m[..grows].fill(f32::NEG_INFINITY);
+        l[..grows].fill(0.0);
+        o[..grows * dh].fill(0.0);
         let kpan = Panels::new(&kp[h * klen..(h + 1) * klen], dh, nk, nr);
         let vpan = Panels::new(&vp[h * vlen..(h + 1) * vlen], nk, dh, nr);
         for k0 in (0..nk).step_by(BK) {
             let kn = BK.min(nk - k0);
-            qk.run(rows, qa, lda, kpan.cols(k0, kn), s, BK, false);
-            for r in 0..rows {
-                let row = &mut s[r * BK..r * BK + kn];
-                let mx = (kern.row_max)(row);
-                // Rescale only when the running maximum grows (after the first tiles it
-                // rarely does): otherwise the factor is exp(0) = 1 exactly, a no-op.
-                if mx > m[r] {
-                    let corr = exp_f32(m[r] - mx);
-                    l[r] *= corr;
-                    m[r] = mx;
-                    for v in &mut o[r * dh..(r + 1) * dh] {
-                        *v *= corr;
+            for b0 in (0..grows).step_by(BQ) {
+                let rows = BQ.min(grows - b0);
+                qk.run(rows, &qa[b0 * lda..], lda, kpan.cols(k0, kn), s, BK, false);
+                for r in 0..rows {
+                    let (row, i) = (&mut s[r * BK..r * BK + kn], b0 + r);
+                    let mx = (kern.row_max)(row);
+                    // Rescale only when the running maximum grows (after the first tiles it
+                    // rarely does): otherwise the factor is exp(0) = 1 exactly, a no-op.
+                    if mx > m[i] {
+                        let corr = exp_f32(m[i] - mx);
+                        l[i] *= corr;
+                        m[i] = mx;
+                        for v in &mut o[i * dh..(i + 1) * dh] {
+                            *v *= corr;
+                        }
                     }
+                    l[i] += (kern.exp_sub_sum)(row, m[i]);
                 }
-                l[r] += (kern.exp_sub_sum)(row, m[r]);
+                kern.gemm.run(rows, s, BK, vpan.rows(k0, kn), &mut o[b0 * dh..], dh, true);
             }
-            kern.gemm.run(rows, s, BK, vpan.rows(k0, kn), o, dh, true);
         }
         let half = dh / 2;
-        for r in 0..rows {
+        for r in 0..grows {
             let inv = 1.0 / l[r];
-            // SAFETY: task (h, qb) owns head h's columns of rows q0..q0+rows.
-            let dst = unsafe { optr.slice((q0 + r) * d, d) };
+            // SAFETY: task (h, g) owns head h's columns of rows g0..g0+grows.
+            let dst = unsafe { optr.slice((g0 + r) * d, d) };
             for (j, v) in ob.iter_mut().enumerate() {
                 *v = o[r * dh + j] * inv;
             }
