@@ -4,7 +4,7 @@
 //! the engine selects once when it is built. The engine loops over layers; nothing here
 //! emits a monolithic forward.
 //!
-//! One emitter per node kind (`attention`, `module`, `registry`), each rendering a template
+//! One emitter per node kind (`attention`, `linear`, `module`, `registry`), each rendering a template
 //! from `templates/` and each with a golden test.
 //!
 //! ```text
@@ -12,6 +12,7 @@
 //! ```
 
 pub mod attention;
+pub mod linear;
 pub mod module;
 pub mod registry;
 
@@ -55,9 +56,10 @@ pub const ISAS: [(&str, &str); 3] = [
 ];
 
 /// The templates, by file name (build scripts print `rerun-if-changed` for each).
-pub const TEMPLATES: [(&str, &str); 3] = [
+pub const TEMPLATES: [(&str, &str); 4] = [
     ("module.rs.tmpl", include_str!("../templates/module.rs.tmpl")),
     ("attention.rs.tmpl", include_str!("../templates/attention.rs.tmpl")),
+    ("linear.rs.tmpl", include_str!("../templates/linear.rs.tmpl")),
     ("registry.rs.tmpl", include_str!("../templates/registry.rs.tmpl")),
 ];
 

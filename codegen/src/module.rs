@@ -3,7 +3,7 @@
 
 use sam_spec::{Spec, StaticSizes};
 
-use crate::{attention, module_name, render, template, DType, ISAS};
+use crate::{attention, linear, module_name, render, template, DType, ISAS};
 
 /// The program comment: the steps the engine runs per batch, with their sizes.
 fn program(spec: &Spec) -> String {
@@ -32,6 +32,7 @@ pub fn emit(spec: &Spec, dtype: DType) -> String {
     let mut arms = String::new();
     for (isa, cfg) in ISAS {
         kernels.push_str(&attention::emit(&sizes, dtype, isa, cfg));
+        kernels.push_str(&linear::emit(&sizes, isa, cfg));
         let variant = match isa {
             "scalar" => "Scalar",
             "avx2" => "Avx2",
@@ -40,8 +41,9 @@ pub fn emit(spec: &Spec, dtype: DType) -> String {
         let arm_cfg = if cfg.is_empty() { String::new() } else { "#[cfg(target_arch = \"x86_64\")]\n            ".to_string() };
         let e = dtype.rust_type();
         arms.push_str(&format!(
-            "            {arm_cfg}Isa::{variant} => SpecKernels {{\n                attention_name: \"{name}\",\n                attn_in: {name}::<f32, {e}, f32>,\n                attn_self: {name}::<f32, f32, f32>,\n                attn_out: {name}::<{e}, f32, {e}>,\n            }},\n",
-            name = attention::name(&sizes, dtype, isa)
+            "            {arm_cfg}Isa::{variant} => SpecKernels {{\n                attention_name: \"{name}\",\n                attn_in: {name}::<f32, {e}, f32>,\n                attn_self: {name}::<f32, f32, f32>,\n                attn_out: {name}::<{e}, f32, {e}>,\n                linear_gemm: {lin},\n            }},\n",
+            name = attention::name(&sizes, dtype, isa),
+            lin = linear::name(isa)
         ));
     }
     render(

@@ -38,11 +38,15 @@ const ATTENTION: [(&str, &str, usize, usize, usize, usize); 4] = [
 ];
 
 fn linear(c: &mut Criterion) {
-    let kern = Isa::detect().kernels().unwrap();
+    let isa = Isa::detect();
     let th = Threads::new(0).unwrap();
     let mut g = c.benchmark_group("linear");
     g.sample_size(20);
     for &(name, m, k, n) in &LINEAR {
+        // The GEMM an engine of the layer's spec runs: its depths fixed by the generator.
+        let mut kern = isa.kernels().unwrap();
+        let gen = if name.starts_with("sam-tiny") { sam_runtime::engine::compiled::sam_tiny_f32::kernels(isa) } else { sam_runtime::engine::compiled::sam_f32::kernels(isa) };
+        kern.linear_gemm = gen.linear_gemm;
         let (x, w) = (rand(m * k, 1), rand(n * k, 2));
         let lin = sam_runtime::engine::pack::Linear::<f32>::new(&w, vec![0.0; n], n, k, kern.gemm.nr);
         let mut y = vec![0.0; m * n];

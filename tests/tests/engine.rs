@@ -186,6 +186,35 @@ fn generated_attention_is_bit_identical_to_the_generic_kernel() {
 }
 
 #[test]
+fn generated_linear_gemms_are_bit_identical_to_the_generic_ones() {
+    // Each of the spec's depths, on row counts with tails (the K loop's order is the same;
+    // only its trip count is a constant). sam's 512 and 1024 run whole blocks of 256.
+    use sam_runtime::engine::compiled::{sam_f32, sam_tiny_f32};
+    use sam_runtime::kernels::{pack_b, packed_len, Panels};
+    let mut rng = weights::SplitMix::new(5);
+    for isa in Isa::available() {
+        let g = isa.kernels().unwrap().gemm;
+        let tables = [(sam_tiny_f32::kernels(isa), [64usize, 128, 256]), (sam_f32::kernels(isa), [128, 512, 1024])];
+        for (sk, depths) in tables {
+            for k in depths {
+                let fixed = (sk.linear_gemm)(k, g);
+                assert!(fixed.kernel as usize != g.kernel as usize, "{isa:?}: depth {k} not specialised");
+                for (m, n) in [(1usize, 1usize), (13, 40), (97, 64)] {
+                    let a: Vec<f32> = (0..m * k).map(|_| rng.normal() as f32).collect();
+                    let b: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
+                    let mut p = vec![0.0; packed_len(k, n, g.nr)];
+                    pack_b(&mut p, &b, k, n, n, g.nr);
+                    let (mut c1, mut c2) = (vec![0.0; m * n], vec![0.0; m * n]);
+                    g.run(m, &a, k, Panels::new(&p, k, n, g.nr), &mut c1, n, false);
+                    fixed.run(m, &a, k, Panels::new(&p, k, n, g.nr), &mut c2, n, false);
+                    assert_eq!(c1, c2, "{isa:?} depth {k}, {m}x{n}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn engine_structured_kernels_keep_positional_halves_bit_identical() {
     use sam_runtime::engine::ops::{self, AttnScratch};
     use sam_runtime::engine::pack::SLinear;

@@ -46,6 +46,18 @@ pub mod small_f16 {
         ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
     }
 
+    /// The GEMM of this spec's linear layers with each of their depths fixed at compile
+    /// time (32, 64, 128; scalar microkernels): constant trip counts in the tile's K loop.
+    /// Any other depth keeps `g`.
+    pub fn linear_gemm__scalar(k: usize, g: Gemm) -> Gemm {
+        match k {
+            32 => Gemm { kernel: micro::scalar::kernel_k::<32>, kernel_h: micro::scalar::kernel_hk::<32>, ..g },
+            64 => Gemm { kernel: micro::scalar::kernel_k::<64>, kernel_h: micro::scalar::kernel_hk::<64>, ..g },
+            128 => Gemm { kernel: micro::scalar::kernel_k::<128>, kernel_h: micro::scalar::kernel_hk::<128>, ..g },
+            _ => g,
+        }
+    }
+
     /// Online-softmax attention, 2 heads of 32, f16 storage; the
     /// score tile's depth is fixed to 32 at compile time (avx2 microkernels).
     /// Queries, key/value panels and output are each f32 or f16 (`SpecKernels`).
@@ -66,6 +78,19 @@ pub mod small_f16 {
         debug_assert_eq!((d, heads), (D_MODEL, HEADS));
         let qk = Gemm { kernel: micro::avx2::kernel_k::<HEAD_DIM>, kernel_h: micro::avx2::kernel_hk::<HEAD_DIM>, ..k.gemm };
         ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
+    }
+
+    /// The GEMM of this spec's linear layers with each of their depths fixed at compile
+    /// time (32, 64, 128; avx2 microkernels): constant trip counts in the tile's K loop.
+    /// Any other depth keeps `g`.
+    #[cfg(target_arch = "x86_64")]
+    pub fn linear_gemm__avx2(k: usize, g: Gemm) -> Gemm {
+        match k {
+            32 => Gemm { kernel: micro::avx2::kernel_k::<32>, kernel_h: micro::avx2::kernel_hk::<32>, ..g },
+            64 => Gemm { kernel: micro::avx2::kernel_k::<64>, kernel_h: micro::avx2::kernel_hk::<64>, ..g },
+            128 => Gemm { kernel: micro::avx2::kernel_k::<128>, kernel_h: micro::avx2::kernel_hk::<128>, ..g },
+            _ => g,
+        }
     }
 
     /// Online-softmax attention, 2 heads of 32, f16 storage; the
@@ -90,6 +115,19 @@ pub mod small_f16 {
         ops::attention_with(k, th, q, nq, D_MODEL, HEADS, kp, vp, nk, out, sc, Const::<HEAD_DIM>, qk)
     }
 
+    /// The GEMM of this spec's linear layers with each of their depths fixed at compile
+    /// time (32, 64, 128; avx512 microkernels): constant trip counts in the tile's K loop.
+    /// Any other depth keeps `g`.
+    #[cfg(target_arch = "x86_64")]
+    pub fn linear_gemm__avx512(k: usize, g: Gemm) -> Gemm {
+        match k {
+            32 => Gemm { kernel: micro::avx512::kernel_k::<32>, kernel_h: micro::avx512::kernel_hk::<32>, ..g },
+            64 => Gemm { kernel: micro::avx512::kernel_k::<64>, kernel_h: micro::avx512::kernel_hk::<64>, ..g },
+            128 => Gemm { kernel: micro::avx512::kernel_k::<128>, kernel_h: micro::avx512::kernel_hk::<128>, ..g },
+            _ => g,
+        }
+    }
+
     /// The kernel table of one ISA.
     pub fn kernels(isa: Isa) -> SpecKernels<f16> {
         match isa {
@@ -98,6 +136,7 @@ pub mod small_f16 {
                 attn_in: attn_online_f16_d32__scalar::<f32, f16, f32>,
                 attn_self: attn_online_f16_d32__scalar::<f32, f32, f32>,
                 attn_out: attn_online_f16_d32__scalar::<f16, f32, f16>,
+                linear_gemm: linear_gemm__scalar,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => SpecKernels {
@@ -105,6 +144,7 @@ pub mod small_f16 {
                 attn_in: attn_online_f16_d32__avx2::<f32, f16, f32>,
                 attn_self: attn_online_f16_d32__avx2::<f32, f32, f32>,
                 attn_out: attn_online_f16_d32__avx2::<f16, f32, f16>,
+                linear_gemm: linear_gemm__avx2,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => SpecKernels {
@@ -112,6 +152,7 @@ pub mod small_f16 {
                 attn_in: attn_online_f16_d32__avx512::<f32, f16, f32>,
                 attn_self: attn_online_f16_d32__avx512::<f32, f32, f32>,
                 attn_out: attn_online_f16_d32__avx512::<f16, f32, f16>,
+                linear_gemm: linear_gemm__avx512,
             },
             #[allow(unreachable_patterns)]
             _ => SpecKernels::generic(),

@@ -49,6 +49,8 @@ pub struct SpecKernels<E> {
     pub attn_in: AttentionFn<f32, E, f32>,
     pub attn_self: AttentionFn<f32, f32, f32>,
     pub attn_out: AttentionFn<E, f32, E>,
+    /// The linear layers' GEMM for a depth (generated: the spec's depths fixed).
+    pub linear_gemm: fn(usize, crate::kernels::Gemm) -> crate::kernels::Gemm,
 }
 
 pub type AttentionFn<Q, P, O> =
@@ -61,6 +63,7 @@ impl<E: Elem> SpecKernels<E> {
             attn_in: ops::attention::<f32, E, f32>,
             attn_self: ops::attention::<f32, f32, f32>,
             attn_out: ops::attention::<E, f32, E>,
+            linear_gemm: crate::kernels::gemm::any_depth,
         }
     }
 }
@@ -206,12 +209,13 @@ impl BatchMatches {
 impl<E: Elem> Engine<E> {
     pub fn new(spec: &Spec, weights: &Weights, opts: &EngineOptions) -> Result<Engine<E>, EngineError> {
         let isa = opts.isa.unwrap_or_else(Isa::detect);
-        let kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
+        let mut kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
         let th = Threads::new(opts.threads).map_err(EngineError::Threads)?;
         let model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
         let sizes = sam_spec::StaticSizes::of(spec);
         let found = E::compiled().iter().find(|c| c.sizes == sizes);
         let sk = found.map_or_else(SpecKernels::generic, |c| (c.kernels)(isa));
+        kern.linear_gemm = sk.linear_gemm;
         Ok(Engine { spec: spec.clone(), kern, sk, compiled: found.map(|c| c.name), th, model })
     }
 

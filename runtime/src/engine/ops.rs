@@ -55,14 +55,15 @@ pub fn linear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, lin: &Linear<W>, x
         }
     };
     let add_bias = |row: &mut [f32]| row.iter_mut().zip(&lin.bias).for_each(|(v, b)| *v += b);
+    let gemm = (kern.linear_gemm)(k, kern.gemm);
     match Y::as_f32_mut(y) {
         Some(yf) => {
-            kern.gemm.run(m, a, lda, lin.panels(), yf, ldy, false);
+            gemm.run(m, a, lda, lin.panels(), yf, ldy, false);
             (0..m).for_each(|r| add_bias(&mut yf[r * ldy..r * ldy + n]));
         }
         None => {
             let c = &mut cbuf[..m * n];
-            kern.gemm.run(m, a, lda, lin.panels(), c, n, false);
+            gemm.run(m, a, lda, lin.panels(), c, n, false);
             for (r, row) in c.chunks_exact_mut(n).enumerate() {
                 add_bias(row);
                 Y::store(kern, row, &mut y[r * ldy..r * ldy + n]);

@@ -27,6 +27,11 @@ impl std::fmt::Debug for Gemm {
     }
 }
 
+/// Any depth: the GEMM as it is (the generated `linear_gemm__*` fix their spec's depths).
+pub fn any_depth(_: usize, g: Gemm) -> Gemm {
+    g
+}
+
 /// K block: a packed panel block of KC × NR floats stays in L1/L2 while MR-row tiles stream.
 pub const KC: usize = 256;
 /// M block: MC rows of A (MC × KC floats) stay in L2 across the panels.
