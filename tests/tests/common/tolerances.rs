@@ -13,7 +13,7 @@ pub const TOKEN_ABS: f32 = 1e-4;
 /// window scores are closer than this. Worst observed gap at a disagreement: none seen.
 pub const WINDOW_TIE: f32 = 1e-3;
 
-/// SIMD GEMM vs an f64 reference, relative to `1 + |c|`, per sqrt(k). Worst observed: 7.8e-7 (AVX2/AVX-512), 5.7e-7 (scalar).
+/// SIMD GEMM vs an f64 reference, relative to `1 + |c|`, per sqrt(k). Worst observed: 7.8e-7 (AVX2/AVX-512), 5.7e-7 (scalar); grouped (convolution rows in place): 6.4e-7 (AVX2/AVX-512), 5.2e-7 (scalar).
 pub const GEMM_REL_PER_SQRT_K: f64 = 4e-5;
 
 /// The softmax exponential (`exp_sub_sum`) vs libm, relative, on a 200,001-point sweep of
