@@ -22,8 +22,9 @@ pub fn name(isa: &str) -> String {
 }
 
 pub fn emit(sizes: &StaticSizes, isa: &str, cfg: &str) -> String {
+    let depths = depths(sizes);
     let mut arms = String::new();
-    for k in depths(sizes) {
+    for &k in &depths {
         // One K block of exactly k; a multiple of the K block runs whole blocks of it.
         let fixed = if k <= MAX_FIXED_DEPTH {
             k
@@ -36,7 +37,7 @@ pub fn emit(sizes: &StaticSizes, isa: &str, cfg: &str) -> String {
             "            {k} => Gemm {{ kernel: micro::{isa}::kernel_k::<{fixed}>, kernel_h: micro::{isa}::kernel_hk::<{fixed}>, ..g }},\n"
         ));
     }
-    let list = depths(sizes).iter().map(|k| k.to_string()).collect::<Vec<_>>().join(", ");
+    let list = depths.iter().map(|k| k.to_string()).collect::<Vec<_>>().join(", ");
     render(template("linear.rs.tmpl"), &[("depths", list), ("isa", isa.to_string()), ("cfg", cfg.to_string()), ("arms", arms.trim_end().to_string())])
 }
 

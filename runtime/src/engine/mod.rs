@@ -426,11 +426,10 @@ impl<E: Elem> Engine<E> {
             ensure(b, max_px_c);
         }
         let Workspace { img, cnn: bufs, lat, levels: lvl, conv: scratch, stage, .. } = ws;
-        // FPN: the coarse resolutions met so far, (stride, (height, width)), in order.
-        // (At most 32: a 33rd stride-2 resolution would be narrower than any image.)
-        let mut levels = [(0usize, (0usize, 0usize)); 32];
-        let mut nl = 0;
-        let mut full_written = false;
+        // FPN: the strides of the coarse sums started so far, `lvl[i]` at `1/strides[i]` (the
+        // taps' strides only grow; a 33rd stride-2 resolution would be narrower than any image).
+        let mut strides = [0usize; 32];
+        let (mut nl, mut prev) = (0, 0);
         let [cur, t1, ds, nxt] = bufs;
         let direct_first = matches!(cnn.layers.first(), Some(Layer::Conv(_)));
         if !direct_first {
@@ -472,28 +471,18 @@ impl<E: Elem> Engine<E> {
                 // there writes it); the sums are merged coarse to fine at the end, so the
                 // full-resolution sum is written once and updated once, not once per stage.
                 let l = &laterals[i];
-                let st = h / ch;
-                let level = if st == 1 { None } else { Some(levels[..nl].iter().position(|&(s, _)| s == st).unwrap_or(nl)) };
-                let n = ch * cw * l.n;
-                let fresh = match level {
-                    None => !full_written,
-                    Some(j) => j == nl,
-                };
-                if let Some(j) = level {
-                    if fresh {
-                        levels[j] = (st, (ch, cw));
-                        nl += 1;
-                    }
+                let (st, n) = (h / ch, ch * cw * l.n);
+                let fresh = st != prev;
+                prev = st;
+                if fresh && st > 1 {
+                    strides[nl] = st;
+                    nl += 1;
                 }
-                let dst: &mut [E] = match level {
-                    None => {
-                        full_written = true;
-                        &mut out[..n]
-                    }
-                    Some(j) => {
-                        ensure(&mut lvl[j], n);
-                        &mut lvl[j][..n]
-                    }
+                let dst: &mut [E] = if st == 1 {
+                    &mut out[..n]
+                } else {
+                    ensure(&mut lvl[nl - 1], n);
+                    &mut lvl[nl - 1][..n]
                 };
                 if fresh {
                     ops::linear(k, th, l, cur, l.k, ch * cw, dst, l.n, stage);
@@ -507,15 +496,16 @@ impl<E: Elem> Engine<E> {
         if let Some((laterals, out)) = fpn {
             let fc = laterals[0].n;
             for j in (1..nl).rev() {
-                let ((sf, (hf, wf)), (sc, _)) = (levels[j - 1], levels[j]);
+                let (sf, sc) = (strides[j - 1], strides[j]);
                 let (fine, coarse) = lvl.split_at_mut(j);
-                ops::add_upsampled(k, th, &mut fine[j - 1][..hf * wf * fc], hf, wf, fc, &coarse[0], sc / sf, stage);
+                ops::add_upsampled(k, th, &mut fine[j - 1][..(h / sf) * (w / sf) * fc], h / sf, w / sf, fc, &coarse[0], sc / sf, stage);
             }
-            if let Some(&(s0, _)) = levels[..nl].first() {
-                if !full_written {
+            if nl > 0 {
+                // No full-resolution stage wrote the output: it is the finest sum upsampled.
+                if cnn.taps[0].1 > 1 {
                     out[..h * w * fc].fill(E::default());
                 }
-                ops::add_upsampled(k, th, &mut out[..h * w * fc], h, w, fc, &lvl[0], s0, stage);
+                ops::add_upsampled(k, th, &mut out[..h * w * fc], h, w, fc, &lvl[0], strides[0], stage);
             }
         }
     }

@@ -351,7 +351,8 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
         let iy0 = (oy * st) as isize - pad as isize;
         let (ky0, ky1) = ((-iy0).max(0) as usize, ((h as isize - iy0).max(0) as usize).min(ks));
         // The task's in-place columns i0..i1 (f32 input only); the rest are gathered.
-        let (i0, i1) = match X::as_f32(x) {
+        let xf = X::as_f32(x);
+        let (i0, i1) = match xf {
             Some(_) => (in_lo.clamp(x0, x0 + n) - x0, in_hi.clamp(in_lo.clamp(x0, x0 + n), x0 + n) - x0),
             None => (0, 0),
         };
@@ -380,7 +381,6 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
             }
         };
         let res = residual.map(|r| read(kern, &r[p0 * cout..(p0 + n) * cout], resbuf));
-        let half_out = Y::as_f32_mut(yt).is_none();
         let out: &mut [f32] = match Y::as_f32_mut(yt) {
             Some(yf) => yf,
             None => &mut tile[..n * cout],
@@ -392,8 +392,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
                 kern.gemm.run(b - a, &patches[..(b - a) * k], k, pan, &mut out[a * cout..], cout, false);
             }
         }
-        if i1 > i0 {
-            let xf = X::as_f32(x).expect("in-place columns need an f32 input");
+        if let Some(xf) = xf.filter(|_| i1 > i0) {
             let base = ((iy0 + ky0 as isize) as usize * w + (x0 + i0) * st - pad) * cin;
             let groups = ky1 - ky0;
             kern.gemm.run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
@@ -411,12 +410,14 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
                 row.iter_mut().for_each(|v| *v = v.max(0.0));
             }
         }
-        if half_out {
+        if !Y::IS_F32 {
             Y::store(kern, &tile[..n * cout], yt);
         }
     });
 }
 
+/// Scratch floats a convolution task needs: patches (widened and gathered), an output
+/// tile and the residual block.
 pub fn conv_scratch<W: Elem>(c: &Conv<W>) -> usize {
     (PIX * (2 * c.lin.k + 2 * c.cout)).max(c.wino.as_ref().map_or(0, |w| w.scratch()))
 }

@@ -167,7 +167,7 @@ impl Gemm {
     /// `c[m × n] (+)= Σ_g a_g[m × kg] · b[g·kg..(g+1)·kg]` with `a_g` starting `g · gstride`
     /// after `a`: an implicit-GEMM convolution reading its kernel rows in place (a kernel
     /// row of an NHWC image is one contiguous run, `lda` apart from pixel to pixel). One
-    /// microkernel call per tile covers every group, so the tile stays in registers.
+    /// microkernel call per tile and depth block covers all of the block's groups.
     #[allow(clippy::too_many_arguments)]
     pub fn run_grouped<B: Elem>(&self, m: usize, a: &[f32], lda: usize, groups: usize, kg: usize, gstride: usize, b: Panels<B>, c: &mut [f32], ldc: usize, acc: bool) {
         let (n, nr) = (b.n, self.nr);
@@ -186,16 +186,15 @@ impl Gemm {
         }
         assert!(a.len() >= (m - 1) * lda + (groups - 1) * gstride + kg && c.len() >= (m - 1) * ldc + n, "gemm operands too short");
         assert!(b.stride >= b.k * nr && b.data.len() >= (n.div_ceil(nr) - 1) * b.stride + b.k * nr, "panels too short");
-        // Depth blocks of at most KC (whole groups, or pieces of one long group), so that a
-        // panel block stays in L1 while the row tiles stream (3×3 stride-2 64→64: 174-194
+        // Depth blocks of at most KC (whole groups, or KC pieces of a longer group), so that
+        // a panel block stays in L1 while the row tiles stream (3×3 stride-2 64→64: 174-194
         // → 196-203 GFLOP/s in alternating runs).
-        let (gb, piece) = if kg <= KC { ((KC / kg).max(1), kg) } else { (1, KC) };
-        let mut g = 0;
-        while g < groups {
-            let (ng, pieces) = if kg <= KC { (gb.min(groups - g), 1) } else { (1, kg.div_ceil(piece)) };
-            for j in 0..pieces {
-                let kk = if kg <= KC { kg } else { piece.min(kg - j * piece) };
-                let (a0, k0) = (g * gstride + j * piece, g * kg + j * piece);
+        let (gb, piece) = if kg <= KC { (KC / kg, kg) } else { (1, KC) };
+        for g in (0..groups).step_by(gb) {
+            let ng = gb.min(groups - g);
+            for j in (0..kg).step_by(piece) {
+                let kk = piece.min(kg - j);
+                let (a0, k0) = (g * gstride + j, g * kg + j);
                 let accumulate = acc || g > 0 || j > 0;
                 for p in 0..n.div_ceil(nr) {
                     let cols = nr.min(n - p * nr);
@@ -210,7 +209,6 @@ impl Gemm {
                     }
                 }
             }
-            g += ng;
         }
     }
 }

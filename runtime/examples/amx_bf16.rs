@@ -1,11 +1,15 @@
-//! A measured try, not an engine path: an AMX-BF16 GEMM at the shape of sam's latent q/k
-//! projection (1152 × 256 → 256), one thread, next to the engine's f32 GEMM on the same
-//! operands. The weights are packed once into VNNI bf16 tiles; the activations are rounded
-//! to bf16 on every call (counted in the time), products summed in f32.
+//! A measured try, not an engine path: AMX-BF16 (`tdpbf16ps`: bf16 products summed in
+//! f32) on one thread. First the tile multiply's rate with its operands in L1 (a 2×2 block
+//! of 16×16 accumulator tiles, two A and two B tile loads per step), next to the f32 FMA
+//! peak `sam bench` measures; then a GEMM at the shape of sam's latent q/k projection
+//! (1152 × 256 → 256) next to the engine's f32 GEMM on the same operands. The weights are
+//! packed once into VNNI bf16 tiles; the activations are rounded to bf16 on every call
+//! (counted in the time).
 //!
 //! ```text
-//! cargo run --release -p sam-runtime --example amx_bf16_gemm
+//! cargo run --release -p sam-runtime --example amx_bf16
 //! ```
+//! Linux only (the tile data state is requested with `arch_prctl`); stable inline assembly.
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 fn main() {
@@ -58,6 +62,36 @@ fn main() {
         cfg.0[16 + 2 * t] = 64;
         cfg.0[48 + t] = 16;
     }
+    // The tile multiply in L1: 7 steps of two 1 KB A and B tiles, cycled.
+    let steps = 4_000_000u64;
+    let t = Instant::now();
+    // SAFETY: the tile state was granted; every load reads 16 rows of 64 bytes below 8 KB
+    // into `a16` / `bt` (both longer), the store writes 16 × 64 bytes of `c`.
+    unsafe {
+        asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr());
+        asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3");
+        for i in 0..steps {
+            let o = (i % 7) as usize * 512;
+            asm!(
+                "tileloadd tmm4, [{a} + {s}]",
+                "tileloadd tmm5, [{a2} + {s}]",
+                "tileloadd tmm6, [{b} + {s}]",
+                "tileloadd tmm7, [{b2} + {s}]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a = in(reg) a16.as_ptr().add(o), a2 = in(reg) a16.as_ptr().add(o + 512),
+                b = in(reg) bt.as_ptr().add(o), b2 = in(reg) bt.as_ptr().add(o + 512), s = in(reg) 64usize,
+            );
+        }
+        asm!("tilestored [{} + {}], tmm0", in(reg) c.as_mut_ptr(), in(reg) 64usize);
+        asm!("tilerelease");
+    }
+    let peak = steps as f64 * 4.0 * (16 * 16 * 32 * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9;
+    let fma = sam_runtime::kernels::peak::fma_peak_gflops(Isa::Avx512, 1, 300);
+    println!("AMX tdpbf16ps in L1, one thread: {peak:.0} GFLOP/s; AVX-512 f32 FMA peak, one thread: {fma:.0} GFLOP/s");
+
     let amx = |a16: &mut [u16], c: &mut [f32]| {
         for (d, &v) in a16.iter_mut().zip(&a) {
             *d = bf(v);
