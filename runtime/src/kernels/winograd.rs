@@ -86,7 +86,7 @@ fn output_tile(m: &[Lanes; 16]) -> [Lanes; 4] {
 /// half inputs are widened into `rows` (`32 × cin`: widened, then gathered) first.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
+fn input_block<X: Elem, const V512: bool>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
     let xf = X::as_f32(x);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
@@ -119,6 +119,15 @@ fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw
             (Some(o), Some(xf)) => &xf[o..o + cin],
             (Some(_), None) => &rows[pos * cin..(pos + 1) * cin],
         });
+        if V512 {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: V512 is only set by the AVX-512 instantiation; every `d[k]` holds
+            // `cin` floats and `v` holds 16 planes of `TILES × cin`.
+            unsafe {
+                avx512::input_tile(d.map(|s| s.as_ptr()), cin, v.as_mut_ptr().add(i * cin), TILES * cin)
+            };
+            continue;
+        }
         let mut c0 = 0;
         while c0 < cin {
             let n = LANES.min(cin - c0);
@@ -143,11 +152,17 @@ fn input_block<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw
 /// `y` points at the `[h·w × cout]` output and no other thread writes these tiles' pixels.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn output_block<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+unsafe fn output_block<Y: Elem, const V512: bool>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
     let (tile, res) = buf.split_at_mut(4 * cout);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
-        let mut c0 = 0;
+        if V512 {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: V512 is only set by the AVX-512 instantiation; `m` holds 16 planes
+            // of `TILES × cout`, `tile` four rows of `cout`.
+            avx512::output_tile(m.as_ptr().add(i * cout), TILES * cout, cout, tile.as_mut_ptr());
+        }
+        let mut c0 = if V512 { cout } else { 0 };
         while c0 < cout {
             let n = LANES.min(cout - c0);
             let mut g = [[0f32; LANES]; 16];
@@ -190,13 +205,13 @@ pub type InputFn<X> = fn(&Kernels, &[X], usize, usize, usize, usize, usize, usiz
 pub type OutputFn<Y> = unsafe fn(&Kernels, &[f32], usize, usize, usize, usize, usize, &[f32], Option<&[Y]>, bool, SyncPtr<Y>, &mut [f32]);
 
 macro_rules! wino_isa {
-    ($input:ident, $output:ident, $feat:literal) => {
+    ($input:ident, $output:ident, $feat:literal, $v512:literal) => {
         #[allow(clippy::too_many_arguments)]
         pub(crate) fn $input<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
             #[target_feature(enable = $feat)]
             #[allow(clippy::too_many_arguments)]
             unsafe fn inner<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
-                input_block(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
+                input_block::<X, $v512>(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
             }
             // SAFETY: only reachable through `Isa::kernels`, which checks the CPU.
             unsafe { inner(k, x, h, w, cin, tw, t0, t1, zeros, rows, v) }
@@ -207,24 +222,91 @@ macro_rules! wino_isa {
         #[target_feature(enable = $feat)]
         #[allow(clippy::too_many_arguments)]
         pub(crate) unsafe fn $output<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-            output_block(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
+            output_block::<Y, $v512>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
         }
     };
 }
 
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn wino_input__scalar<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
-    input_block(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
+    input_block::<X, false>(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
 }
 
 /// # Safety
 /// As `output_block`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn wino_output__scalar<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-    output_block(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
+    output_block::<Y, false>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
 }
 
 #[cfg(target_arch = "x86_64")]
-wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma");
+wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma", false);
 #[cfg(target_arch = "x86_64")]
-wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f");
+wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f", true);
+
+/// The transforms on whole registers: 16 channels a step (a masked step for the tail),
+/// straight from the input rows to the 16 planes (the portable lanes above go through
+/// stack copies, which cost as much as the arithmetic). The same adds and subtracts in the
+/// same order: the scalar path's bits.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    #[inline(always)]
+    unsafe fn mask(n: usize) -> __mmask16 {
+        if n >= 16 { 0xffff } else { (1u32 << n) as u16 - 1 }
+    }
+
+    /// `Bᵀ d B` of one tile: `d[r·4 + c]` points at input row r, column c (`n` channels);
+    /// plane ξ is written at `v + ξ · plane`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn input_tile(d: [*const f32; 16], n: usize, v: *mut f32, plane: usize) {
+        let mut c0 = 0;
+        while c0 < n {
+            let m = mask(n - c0);
+            let e: [__m512; 16] = std::array::from_fn(|k| _mm512_maskz_loadu_ps(m, d[k].add(c0)));
+            let mut r = [_mm512_setzero_ps(); 16];
+            for c in 0..4 {
+                r[c] = _mm512_sub_ps(e[c], e[8 + c]);
+                r[4 + c] = _mm512_add_ps(e[4 + c], e[8 + c]);
+                r[8 + c] = _mm512_sub_ps(e[8 + c], e[4 + c]);
+                r[12 + c] = _mm512_sub_ps(e[4 + c], e[12 + c]);
+            }
+            for row in 0..4 {
+                let q = &r[row * 4..row * 4 + 4];
+                let o = [_mm512_sub_ps(q[0], q[2]), _mm512_add_ps(q[1], q[2]), _mm512_sub_ps(q[2], q[1]), _mm512_sub_ps(q[1], q[3])];
+                for (j, o) in o.into_iter().enumerate() {
+                    _mm512_mask_storeu_ps(v.add((row * 4 + j) * plane + c0), m, o);
+                }
+            }
+            c0 += 16;
+        }
+    }
+
+    /// `Aᵀ m A` of one tile: plane k at `m + k · plane` (`n` channels); the four outputs
+    /// (row-major in the 2×2 tile) to `out + q · n`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn output_tile(m: *const f32, plane: usize, n: usize, out: *mut f32) {
+        let mut c0 = 0;
+        while c0 < n {
+            let mk = mask(n - c0);
+            let g: [__m512; 16] = std::array::from_fn(|k| _mm512_maskz_loadu_ps(mk, m.add(k * plane + c0)));
+            let mut t0 = [_mm512_setzero_ps(); 4];
+            let mut t1 = [_mm512_setzero_ps(); 4];
+            for c in 0..4 {
+                t0[c] = _mm512_add_ps(_mm512_add_ps(g[c], g[4 + c]), g[8 + c]);
+                t1[c] = _mm512_sub_ps(_mm512_sub_ps(g[4 + c], g[8 + c]), g[12 + c]);
+            }
+            let o = [
+                _mm512_add_ps(_mm512_add_ps(t0[0], t0[1]), t0[2]),
+                _mm512_sub_ps(_mm512_sub_ps(t0[1], t0[2]), t0[3]),
+                _mm512_add_ps(_mm512_add_ps(t1[0], t1[1]), t1[2]),
+                _mm512_sub_ps(_mm512_sub_ps(t1[1], t1[2]), t1[3]),
+            ];
+            for (q, o) in o.into_iter().enumerate() {
+                _mm512_mask_storeu_ps(out.add(q * n + c0), mk, o);
+            }
+            c0 += 16;
+        }
+    }
+}
