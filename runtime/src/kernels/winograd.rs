@@ -114,17 +114,20 @@ fn input_block<X: Elem, const V512: bool>(k: &Kernels, x: &[X], h: usize, w: usi
             X::load(k, g, wide);
         }
         let rows: &[f32] = rows;
-        let d: [&[f32]; 16] = std::array::from_fn(|pos| match (off[pos], xf) {
-            (None, _) => zeros,
-            (Some(o), Some(xf)) => &xf[o..o + cin],
-            (Some(_), None) => &rows[pos * cin..(pos + 1) * cin],
-        });
+        let mut d: [&[f32]; 16] = [zeros; 16];
+        for (pos, dp) in d.iter_mut().enumerate() {
+            *dp = match (off[pos], xf) {
+                (None, _) => zeros,
+                (Some(o), Some(xf)) => &xf[o..o + cin],
+                (Some(_), None) => &rows[pos * cin..(pos + 1) * cin],
+            };
+        }
         if V512 {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: V512 is only set by the AVX-512 instantiation; every `d[k]` holds
             // `cin` floats and `v` holds 16 planes of `TILES × cin`.
             unsafe {
-                avx512::input_tile(d.map(|s| s.as_ptr()), cin, v.as_mut_ptr().add(i * cin), TILES * cin)
+                avx512::input_tile(&d, cin, v.as_mut_ptr().add(i * cin), TILES * cin)
             };
             continue;
         }
@@ -257,14 +260,19 @@ mod avx512 {
         if n >= 16 { 0xffff } else { (1u32 << n) as u16 - 1 }
     }
 
-    /// `Bᵀ d B` of one tile: `d[r·4 + c]` points at input row r, column c (`n` channels);
+    /// `Bᵀ d B` of one tile: `d[r·4 + c]` is input row r, column c (`n` channels);
     /// plane ξ is written at `v + ξ · plane`.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn input_tile(d: [*const f32; 16], n: usize, v: *mut f32, plane: usize) {
+    pub(super) unsafe fn input_tile(d: &[&[f32]; 16], n: usize, v: *mut f32, plane: usize) {
         let mut c0 = 0;
         while c0 < n {
             let m = mask(n - c0);
-            let e: [__m512; 16] = std::array::from_fn(|k| _mm512_maskz_loadu_ps(m, d[k].add(c0)));
+            // Plain loops, not `array::from_fn`: a std function is not inlined into a
+            // `target_feature` one, and its arrays then go through memory.
+            let mut e = [_mm512_setzero_ps(); 16];
+            for k in 0..16 {
+                e[k] = _mm512_maskz_loadu_ps(m, d[k].as_ptr().add(c0));
+            }
             let mut r = [_mm512_setzero_ps(); 16];
             for c in 0..4 {
                 r[c] = _mm512_sub_ps(e[c], e[8 + c]);
@@ -290,7 +298,10 @@ mod avx512 {
         let mut c0 = 0;
         while c0 < n {
             let mk = mask(n - c0);
-            let g: [__m512; 16] = std::array::from_fn(|k| _mm512_maskz_loadu_ps(mk, m.add(k * plane + c0)));
+            let mut g = [_mm512_setzero_ps(); 16];
+            for k in 0..16 {
+                g[k] = _mm512_maskz_loadu_ps(mk, m.add(k * plane + c0));
+            }
             let mut t0 = [_mm512_setzero_ps(); 4];
             let mut t1 = [_mm512_setzero_ps(); 4];
             for c in 0..4 {
