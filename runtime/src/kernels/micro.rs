@@ -175,20 +175,25 @@ pub mod avx512 {
         // the panel holds half values, widened as they are loaded.
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm512_setzero_ps(); 2]; R];
-        for g in 0..groups {
-            let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
-            for kk in 0..k {
-                let (b0, b1) = if H {
-                    let h = p as *const u16;
-                    (_mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR) as *const __m256i)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR + 16) as *const __m256i)))
-                } else {
-                    let f = p as *const f32;
-                    (_mm512_loadu_ps(f.add(kk * NR)), _mm512_loadu_ps(f.add(kk * NR + 16)))
-                };
-                for (r, row) in t.iter_mut().enumerate() {
-                    let av = _mm512_set1_ps(*a.add(r * lda + kk));
-                    row[0] = _mm512_fmadd_ps(av, b0, row[0]);
-                    row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+        if R == MR && !H {
+            let full = full_tile(groups, k, a, lda, gstride, p as *const f32);
+            t.copy_from_slice(&full[..R]);
+        } else {
+            for g in 0..groups {
+                let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
+                for kk in 0..k {
+                    let (b0, b1) = if H {
+                        let h = p as *const u16;
+                        (_mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR) as *const __m256i)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR + 16) as *const __m256i)))
+                    } else {
+                        let f = p as *const f32;
+                        (_mm512_loadu_ps(f.add(kk * NR)), _mm512_loadu_ps(f.add(kk * NR + 16)))
+                    };
+                    for (r, row) in t.iter_mut().enumerate() {
+                        let av = _mm512_set1_ps(*a.add(r * lda + kk));
+                        row[0] = _mm512_fmadd_ps(av, b0, row[0]);
+                        row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+                    }
                 }
             }
         }
@@ -204,6 +209,90 @@ pub mod avx512 {
             _mm512_mask_storeu_ps(cr, m0, v0);
             _mm512_mask_storeu_ps(cr.add(16), m1, v1);
         }
+    }
+
+    /// One k step of the full tile: the panel row, then a broadcast and two FMAs per A row
+    /// (row r at `a{3·(r/3)} + (r%3)·lda`); `$u` is the step within the unrolled body.
+    macro_rules! step {
+        ($u:literal) => {
+            concat!(
+                "vmovups {b0}, [{p} + 128*", $u, "]\n",
+                "vmovups {b1}, [{p} + 128*", $u, " + 64]\n",
+                "vbroadcastss {t}, [{a0} + 4*", $u, "]\n", "vfmadd231ps {c0}, {t}, {b0}\n", "vfmadd231ps {c1}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a0} + {l} + 4*", $u, "]\n", "vfmadd231ps {c2}, {t}, {b0}\n", "vfmadd231ps {c3}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a0} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c4}, {t}, {b0}\n", "vfmadd231ps {c5}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a3} + 4*", $u, "]\n", "vfmadd231ps {c6}, {t}, {b0}\n", "vfmadd231ps {c7}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a3} + {l} + 4*", $u, "]\n", "vfmadd231ps {c8}, {t}, {b0}\n", "vfmadd231ps {c9}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a3} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c10}, {t}, {b0}\n", "vfmadd231ps {c11}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a6} + 4*", $u, "]\n", "vfmadd231ps {c12}, {t}, {b0}\n", "vfmadd231ps {c13}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a6} + {l} + 4*", $u, "]\n", "vfmadd231ps {c14}, {t}, {b0}\n", "vfmadd231ps {c15}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a6} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c16}, {t}, {b0}\n", "vfmadd231ps {c17}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a9} + 4*", $u, "]\n", "vfmadd231ps {c18}, {t}, {b0}\n", "vfmadd231ps {c19}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a9} + {l} + 4*", $u, "]\n", "vfmadd231ps {c20}, {t}, {b0}\n", "vfmadd231ps {c21}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a9} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c22}, {t}, {b0}\n", "vfmadd231ps {c23}, {t}, {b1}\n",
+            )
+        };
+    }
+
+    /// The full 12 × 32 tile on f32 panels with a run-time depth, in assembly: LLVM
+    /// recomputes the twelve row addresses every k step (some 16 integer ops per 24 FMAs,
+    /// competing for the FMA ports); here four row pointers, `lda` in a register and the
+    /// k steps unrolled by four leave about 1.5.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn full_tile(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32) -> [[__m512; 2]; MR] {
+        let z = _mm512_setzero_ps();
+        let (mut c0, mut c1, mut c2, mut c3, mut c4, mut c5, mut c6, mut c7) = (z, z, z, z, z, z, z, z);
+        let (mut c8, mut c9, mut c10, mut c11, mut c12, mut c13, mut c14, mut c15) = (z, z, z, z, z, z, z, z);
+        let (mut c16, mut c17, mut c18, mut c19, mut c20, mut c21, mut c22, mut c23) = (z, z, z, z, z, z, z, z);
+        let (k4, rem) = (k / 4, k % 4);
+        for g in 0..groups {
+            let a0 = a.add(g * gstride);
+            let (mut a0, mut a3, mut a6, mut a9) = (a0, a0.add(3 * lda), a0.add(6 * lda), a0.add(9 * lda));
+            let mut pp = p.add(g * k * NR);
+            // SAFETY (both blocks): the caller's bounds cover rows a + r·lda, r < 12, k
+            // values each, and k panel rows of 32 floats; only the named registers change.
+            if k4 > 0 {
+                std::arch::asm!(
+                    "2:",
+                    step!(0), step!(1), step!(2), step!(3),
+                    "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
+                    "add {p}, 512",
+                    "dec {n}",
+                    "jnz 2b",
+                    a0 = inout(reg) a0, a3 = inout(reg) a3, a6 = inout(reg) a6, a9 = inout(reg) a9,
+                    p = inout(reg) pp, n = inout(reg) k4 => _, l = in(reg) lda * 4,
+                    b0 = out(zmm_reg) _, b1 = out(zmm_reg) _, t = out(zmm_reg) _,
+                    c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
+                    c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
+                    c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
+                    c12 = inout(zmm_reg) c12, c13 = inout(zmm_reg) c13, c14 = inout(zmm_reg) c14, c15 = inout(zmm_reg) c15,
+                    c16 = inout(zmm_reg) c16, c17 = inout(zmm_reg) c17, c18 = inout(zmm_reg) c18, c19 = inout(zmm_reg) c19,
+                    c20 = inout(zmm_reg) c20, c21 = inout(zmm_reg) c21, c22 = inout(zmm_reg) c22, c23 = inout(zmm_reg) c23,
+                    options(nostack, readonly),
+                );
+            }
+            if rem > 0 {
+                std::arch::asm!(
+                    "2:",
+                    step!(0),
+                    "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
+                    "add {p}, 128",
+                    "dec {n}",
+                    "jnz 2b",
+                    a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _, a6 = inout(reg) a6 => _, a9 = inout(reg) a9 => _,
+                    p = inout(reg) pp => _, n = inout(reg) rem => _, l = in(reg) lda * 4,
+                    b0 = out(zmm_reg) _, b1 = out(zmm_reg) _, t = out(zmm_reg) _,
+                    c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
+                    c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
+                    c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
+                    c12 = inout(zmm_reg) c12, c13 = inout(zmm_reg) c13, c14 = inout(zmm_reg) c14, c15 = inout(zmm_reg) c15,
+                    c16 = inout(zmm_reg) c16, c17 = inout(zmm_reg) c17, c18 = inout(zmm_reg) c18, c19 = inout(zmm_reg) c19,
+                    c20 = inout(zmm_reg) c20, c21 = inout(zmm_reg) c21, c22 = inout(zmm_reg) c22, c23 = inout(zmm_reg) c23,
+                    options(nostack, readonly),
+                );
+            }
+        }
+        [[c0, c1], [c2, c3], [c4, c5], [c6, c7], [c8, c9], [c10, c11], [c12, c13], [c14, c15], [c16, c17], [c18, c19], [c20, c21], [c22, c23]]
     }
 
     entry_points!(dispatch);
