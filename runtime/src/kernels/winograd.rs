@@ -86,7 +86,7 @@ fn output_tile(m: &[Lanes; 16]) -> [Lanes; 4] {
 /// half inputs are widened into `rows` (`32 × cin`: widened, then gathered) first.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn input_block<X: Elem, const V512: bool>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
+fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
     let xf = X::as_f32(x);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
@@ -122,16 +122,16 @@ fn input_block<X: Elem, const V512: bool>(k: &Kernels, x: &[X], h: usize, w: usi
                 (Some(_), None) => &rows[pos * cin..(pos + 1) * cin],
             };
         }
-        if V512 {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: V512 is only set by the AVX-512 instantiation; every `d[k]` holds
-            // `cin` floats and `v` holds 16 planes of `TILES × cin`.
-            unsafe {
-                avx512::input_tile(&d, cin, v.as_mut_ptr().add(i * cin), TILES * cin)
-            };
-            continue;
-        }
+        // SAFETY: REG is set only by the instantiations of these ISAs; every `d[k]` holds
+        // `cin` floats and `v` 16 planes of `TILES × cin`.
+        #[allow(unused_mut)]
         let mut c0 = 0;
+        #[cfg(target_arch = "x86_64")]
+        match REG {
+            16 => c0 = unsafe { avx512::input_tile(&d, cin, v.as_mut_ptr().add(i * cin), TILES * cin) },
+            8 => c0 = unsafe { avx2::input_tile(&d, cin, v.as_mut_ptr().add(i * cin), TILES * cin) },
+            _ => {}
+        }
         while c0 < cin {
             let n = LANES.min(cin - c0);
             let mut e = [[0f32; LANES]; 16];
@@ -155,17 +155,20 @@ fn input_block<X: Elem, const V512: bool>(k: &Kernels, x: &[X], h: usize, w: usi
 /// `y` points at the `[h·w × cout]` output and no other thread writes these tiles' pixels.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn output_block<Y: Elem, const V512: bool>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
     let (tile, res) = buf.split_at_mut(4 * cout);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
-        if V512 {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: V512 is only set by the AVX-512 instantiation; `m` holds 16 planes
-            // of `TILES × cout`, `tile` four rows of `cout`.
-            avx512::output_tile(m.as_ptr().add(i * cout), TILES * cout, cout, tile.as_mut_ptr());
+        // SAFETY: REG is set only by the instantiations of these ISAs; `m` holds 16 planes
+        // of `TILES × cout`, `tile` four rows of `cout`.
+        #[allow(unused_mut)]
+        let mut c0 = 0;
+        #[cfg(target_arch = "x86_64")]
+        match REG {
+            16 => c0 = avx512::output_tile(m.as_ptr().add(i * cout), TILES * cout, cout, tile.as_mut_ptr()),
+            8 => c0 = avx2::output_tile(m.as_ptr().add(i * cout), TILES * cout, cout, tile.as_mut_ptr()),
+            _ => {}
         }
-        let mut c0 = if V512 { cout } else { 0 };
         while c0 < cout {
             let n = LANES.min(cout - c0);
             let mut g = [[0f32; LANES]; 16];
@@ -208,13 +211,13 @@ pub type InputFn<X> = fn(&Kernels, &[X], usize, usize, usize, usize, usize, usiz
 pub type OutputFn<Y> = unsafe fn(&Kernels, &[f32], usize, usize, usize, usize, usize, &[f32], Option<&[Y]>, bool, SyncPtr<Y>, &mut [f32]);
 
 macro_rules! wino_isa {
-    ($input:ident, $output:ident, $feat:literal, $v512:literal) => {
+    ($input:ident, $output:ident, $feat:literal, $reg:literal) => {
         #[allow(clippy::too_many_arguments)]
         pub(crate) fn $input<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
             #[target_feature(enable = $feat)]
             #[allow(clippy::too_many_arguments)]
             unsafe fn inner<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
-                input_block::<X, $v512>(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
+                input_block::<X, $reg>(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
             }
             // SAFETY: only reachable through `Isa::kernels`, which checks the CPU.
             unsafe { inner(k, x, h, w, cin, tw, t0, t1, zeros, rows, v) }
@@ -225,99 +228,164 @@ macro_rules! wino_isa {
         #[target_feature(enable = $feat)]
         #[allow(clippy::too_many_arguments)]
         pub(crate) unsafe fn $output<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-            output_block::<Y, $v512>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
+            output_block::<Y, $reg>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
         }
     };
 }
 
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn wino_input__scalar<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
-    input_block::<X, false>(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
+    input_block::<X, 0>(k, x, h, w, cin, tw, t0, t1, zeros, rows, v)
 }
 
 /// # Safety
 /// As `output_block`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn wino_output__scalar<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-    output_block::<Y, false>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
+    output_block::<Y, 0>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
 }
 
 #[cfg(target_arch = "x86_64")]
-wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma", false);
+wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma", 8);
 #[cfg(target_arch = "x86_64")]
-wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f", true);
+wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f", 16);
 
-/// The transforms on whole registers: 16 channels a step (a masked step for the tail),
-/// straight from the input rows to the 16 planes (the portable lanes above go through
-/// stack copies, which cost as much as the arithmetic). The same adds and subtracts in the
-/// same order: the scalar path's bits.
+/// The transforms on whole registers, straight from the input rows to the 16 planes and
+/// back (the portable lanes above go through stack copies, which cost as much as the
+/// arithmetic): the same adds and subtracts in the same order, so the scalar path's bits.
+/// Each ISA module gives its vector type, loads, stores and whether the tail is masked
+/// (AVX-512) or left to the portable lanes (AVX2: the channels done are returned).
+macro_rules! register_transforms {
+    ($feat:literal) => {
+        /// `Bᵀ d B` of one tile: `d[r·4 + c]` is input row r, column c (`n` channels);
+        /// plane ξ is written at `v + ξ · plane`. Returns the channels done.
+        #[target_feature(enable = $feat)]
+        pub(super) unsafe fn input_tile(d: &[&[f32]; 16], n: usize, v: *mut f32, plane: usize) -> usize {
+            let mut c0 = 0;
+            while c0 < n && (MASKED || c0 + LANES <= n) {
+                // Plain loops, not `array::from_fn`: a std function is not inlined into a
+                // `target_feature` one, and its arrays then go through memory.
+                let mut e = [zero(); 16];
+                for k in 0..16 {
+                    e[k] = ld(d[k].as_ptr().add(c0), n - c0);
+                }
+                let mut r = [zero(); 16];
+                for c in 0..4 {
+                    r[c] = sub(e[c], e[8 + c]);
+                    r[4 + c] = add(e[4 + c], e[8 + c]);
+                    r[8 + c] = sub(e[8 + c], e[4 + c]);
+                    r[12 + c] = sub(e[4 + c], e[12 + c]);
+                }
+                for row in 0..4 {
+                    let q = &r[row * 4..row * 4 + 4];
+                    let o = [sub(q[0], q[2]), add(q[1], q[2]), sub(q[2], q[1]), sub(q[1], q[3])];
+                    for (j, o) in o.into_iter().enumerate() {
+                        st(v.add((row * 4 + j) * plane + c0), n - c0, o);
+                    }
+                }
+                c0 += LANES;
+            }
+            c0.min(n)
+        }
+
+        /// `Aᵀ m A` of one tile: plane k at `m + k · plane` (`n` channels); the four
+        /// outputs (row-major in the 2×2 tile) to `out + q · n`. Returns the channels done.
+        #[target_feature(enable = $feat)]
+        pub(super) unsafe fn output_tile(m: *const f32, plane: usize, n: usize, out: *mut f32) -> usize {
+            let mut c0 = 0;
+            while c0 < n && (MASKED || c0 + LANES <= n) {
+                let mut g = [zero(); 16];
+                for k in 0..16 {
+                    g[k] = ld(m.add(k * plane + c0), n - c0);
+                }
+                let mut t0 = [zero(); 4];
+                let mut t1 = [zero(); 4];
+                for c in 0..4 {
+                    t0[c] = add(add(g[c], g[4 + c]), g[8 + c]);
+                    t1[c] = sub(sub(g[4 + c], g[8 + c]), g[12 + c]);
+                }
+                let o = [add(add(t0[0], t0[1]), t0[2]), sub(sub(t0[1], t0[2]), t0[3]), add(add(t1[0], t1[1]), t1[2]), sub(sub(t1[1], t1[2]), t1[3])];
+                for (q, o) in o.into_iter().enumerate() {
+                    st(out.add(q * n + c0), n - c0, o);
+                }
+                c0 += LANES;
+            }
+            c0.min(n)
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use std::arch::x86_64::*;
+    const LANES: usize = 16;
+    const MASKED: bool = true;
 
-    #[inline(always)]
+    #[inline]
+    #[target_feature(enable = "avx512f")]
     unsafe fn mask(n: usize) -> __mmask16 {
         if n >= 16 { 0xffff } else { (1u32 << n) as u16 - 1 }
     }
-
-    /// `Bᵀ d B` of one tile: `d[r·4 + c]` is input row r, column c (`n` channels);
-    /// plane ξ is written at `v + ξ · plane`.
+    #[inline]
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn input_tile(d: &[&[f32]; 16], n: usize, v: *mut f32, plane: usize) {
-        let mut c0 = 0;
-        while c0 < n {
-            let m = mask(n - c0);
-            // Plain loops, not `array::from_fn`: a std function is not inlined into a
-            // `target_feature` one, and its arrays then go through memory.
-            let mut e = [_mm512_setzero_ps(); 16];
-            for k in 0..16 {
-                e[k] = _mm512_maskz_loadu_ps(m, d[k].as_ptr().add(c0));
-            }
-            let mut r = [_mm512_setzero_ps(); 16];
-            for c in 0..4 {
-                r[c] = _mm512_sub_ps(e[c], e[8 + c]);
-                r[4 + c] = _mm512_add_ps(e[4 + c], e[8 + c]);
-                r[8 + c] = _mm512_sub_ps(e[8 + c], e[4 + c]);
-                r[12 + c] = _mm512_sub_ps(e[4 + c], e[12 + c]);
-            }
-            for row in 0..4 {
-                let q = &r[row * 4..row * 4 + 4];
-                let o = [_mm512_sub_ps(q[0], q[2]), _mm512_add_ps(q[1], q[2]), _mm512_sub_ps(q[2], q[1]), _mm512_sub_ps(q[1], q[3])];
-                for (j, o) in o.into_iter().enumerate() {
-                    _mm512_mask_storeu_ps(v.add((row * 4 + j) * plane + c0), m, o);
-                }
-            }
-            c0 += 16;
-        }
+    unsafe fn zero() -> __m512 {
+        _mm512_setzero_ps()
     }
-
-    /// `Aᵀ m A` of one tile: plane k at `m + k · plane` (`n` channels); the four outputs
-    /// (row-major in the 2×2 tile) to `out + q · n`.
+    #[inline]
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn output_tile(m: *const f32, plane: usize, n: usize, out: *mut f32) {
-        let mut c0 = 0;
-        while c0 < n {
-            let mk = mask(n - c0);
-            let mut g = [_mm512_setzero_ps(); 16];
-            for k in 0..16 {
-                g[k] = _mm512_maskz_loadu_ps(mk, m.add(k * plane + c0));
-            }
-            let mut t0 = [_mm512_setzero_ps(); 4];
-            let mut t1 = [_mm512_setzero_ps(); 4];
-            for c in 0..4 {
-                t0[c] = _mm512_add_ps(_mm512_add_ps(g[c], g[4 + c]), g[8 + c]);
-                t1[c] = _mm512_sub_ps(_mm512_sub_ps(g[4 + c], g[8 + c]), g[12 + c]);
-            }
-            let o = [
-                _mm512_add_ps(_mm512_add_ps(t0[0], t0[1]), t0[2]),
-                _mm512_sub_ps(_mm512_sub_ps(t0[1], t0[2]), t0[3]),
-                _mm512_add_ps(_mm512_add_ps(t1[0], t1[1]), t1[2]),
-                _mm512_sub_ps(_mm512_sub_ps(t1[1], t1[2]), t1[3]),
-            ];
-            for (q, o) in o.into_iter().enumerate() {
-                _mm512_mask_storeu_ps(out.add(q * n + c0), mk, o);
-            }
-            c0 += 16;
-        }
+    unsafe fn add(a: __m512, b: __m512) -> __m512 {
+        _mm512_add_ps(a, b)
     }
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn sub(a: __m512, b: __m512) -> __m512 {
+        _mm512_sub_ps(a, b)
+    }
+    /// The first `min(rest, 16)` lanes at `p`, zeros after.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn ld(p: *const f32, rest: usize) -> __m512 {
+        _mm512_maskz_loadu_ps(mask(rest), p)
+    }
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn st(p: *mut f32, rest: usize, v: __m512) {
+        _mm512_mask_storeu_ps(p, mask(rest), v)
+    }
+    register_transforms!("avx512f");
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+    const LANES: usize = 8;
+    const MASKED: bool = false;
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn zero() -> __m256 {
+        _mm256_setzero_ps()
+    }
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn add(a: __m256, b: __m256) -> __m256 {
+        _mm256_add_ps(a, b)
+    }
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn sub(a: __m256, b: __m256) -> __m256 {
+        _mm256_sub_ps(a, b)
+    }
+    /// Eight lanes at `p` (whole groups only: the tail is the portable path's).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn ld(p: *const f32, _rest: usize) -> __m256 {
+        _mm256_loadu_ps(p)
+    }
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn st(p: *mut f32, _rest: usize, v: __m256) {
+        _mm256_storeu_ps(p, v)
+    }
+    register_transforms!("avx2,fma");
 }
