@@ -244,53 +244,41 @@ pub mod avx512 {
         let (mut c0, mut c1, mut c2, mut c3, mut c4, mut c5, mut c6, mut c7) = (z, z, z, z, z, z, z, z);
         let (mut c8, mut c9, mut c10, mut c11, mut c12, mut c13, mut c14, mut c15) = (z, z, z, z, z, z, z, z);
         let (mut c16, mut c17, mut c18, mut c19, mut c20, mut c21, mut c22, mut c23) = (z, z, z, z, z, z, z, z);
-        let (k4, rem) = (k / 4, k % 4);
         for g in 0..groups {
             let a0 = a.add(g * gstride);
-            let (mut a0, mut a3, mut a6, mut a9) = (a0, a0.add(3 * lda), a0.add(6 * lda), a0.add(9 * lda));
-            let mut pp = p.add(g * k * NR);
-            // SAFETY (both blocks): the caller's bounds cover rows a + r·lda, r < 12, k
-            // values each, and k panel rows of 32 floats; only the named registers change.
-            if k4 > 0 {
-                std::arch::asm!(
-                    "2:",
-                    step!(0), step!(1), step!(2), step!(3),
-                    "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
-                    "add {p}, 512",
-                    "dec {n}",
-                    "jnz 2b",
-                    a0 = inout(reg) a0, a3 = inout(reg) a3, a6 = inout(reg) a6, a9 = inout(reg) a9,
-                    p = inout(reg) pp, n = inout(reg) k4 => _, l = in(reg) lda * 4,
-                    b0 = out(zmm_reg) _, b1 = out(zmm_reg) _, t = out(zmm_reg) _,
-                    c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
-                    c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
-                    c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
-                    c12 = inout(zmm_reg) c12, c13 = inout(zmm_reg) c13, c14 = inout(zmm_reg) c14, c15 = inout(zmm_reg) c15,
-                    c16 = inout(zmm_reg) c16, c17 = inout(zmm_reg) c17, c18 = inout(zmm_reg) c18, c19 = inout(zmm_reg) c19,
-                    c20 = inout(zmm_reg) c20, c21 = inout(zmm_reg) c21, c22 = inout(zmm_reg) c22, c23 = inout(zmm_reg) c23,
-                    options(nostack, readonly),
-                );
-            }
-            if rem > 0 {
-                std::arch::asm!(
-                    "2:",
-                    step!(0),
-                    "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
-                    "add {p}, 128",
-                    "dec {n}",
-                    "jnz 2b",
-                    a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _, a6 = inout(reg) a6 => _, a9 = inout(reg) a9 => _,
-                    p = inout(reg) pp => _, n = inout(reg) rem => _, l = in(reg) lda * 4,
-                    b0 = out(zmm_reg) _, b1 = out(zmm_reg) _, t = out(zmm_reg) _,
-                    c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
-                    c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
-                    c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
-                    c12 = inout(zmm_reg) c12, c13 = inout(zmm_reg) c13, c14 = inout(zmm_reg) c14, c15 = inout(zmm_reg) c15,
-                    c16 = inout(zmm_reg) c16, c17 = inout(zmm_reg) c17, c18 = inout(zmm_reg) c18, c19 = inout(zmm_reg) c19,
-                    c20 = inout(zmm_reg) c20, c21 = inout(zmm_reg) c21, c22 = inout(zmm_reg) c22, c23 = inout(zmm_reg) c23,
-                    options(nostack, readonly),
-                );
-            }
+            let (a3, a6, a9) = (a0.add(3 * lda), a0.add(6 * lda), a0.add(9 * lda));
+            // SAFETY: the caller's bounds cover rows a + r·lda, r < 12, k values each, and
+            // k panel rows of 32 floats; only the named registers change.
+            std::arch::asm!(
+                "test {n4}, {n4}",
+                "jz 3f",
+                "2:",
+                step!(0), step!(1), step!(2), step!(3),
+                "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
+                "add {p}, 512",
+                "dec {n4}",
+                "jnz 2b",
+                "3:",
+                "test {n1}, {n1}",
+                "jz 5f",
+                "4:",
+                step!(0),
+                "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
+                "add {p}, 128",
+                "dec {n1}",
+                "jnz 4b",
+                "5:",
+                a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _, a6 = inout(reg) a6 => _, a9 = inout(reg) a9 => _,
+                p = inout(reg) p.add(g * k * NR) => _, n4 = inout(reg) k / 4 => _, n1 = inout(reg) k % 4 => _, l = in(reg) lda * 4,
+                b0 = out(zmm_reg) _, b1 = out(zmm_reg) _, t = out(zmm_reg) _,
+                c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
+                c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
+                c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
+                c12 = inout(zmm_reg) c12, c13 = inout(zmm_reg) c13, c14 = inout(zmm_reg) c14, c15 = inout(zmm_reg) c15,
+                c16 = inout(zmm_reg) c16, c17 = inout(zmm_reg) c17, c18 = inout(zmm_reg) c18, c19 = inout(zmm_reg) c19,
+                c20 = inout(zmm_reg) c20, c21 = inout(zmm_reg) c21, c22 = inout(zmm_reg) c22, c23 = inout(zmm_reg) c23,
+                options(nostack, readonly),
+            );
         }
         [[c0, c1], [c2, c3], [c4, c5], [c6, c7], [c8, c9], [c10, c11], [c12, c13], [c14, c15], [c16, c17], [c18, c19], [c20, c21], [c22, c23]]
     }

@@ -1,6 +1,6 @@
-//! Winograd F(2×2, 3×3) transforms, 16 channels at a time in fixed-size lanes; written once
-//! and compiled per ISA (`target_feature`) so that LLVM vectorises the lanes. No FMA, so
-//! every ISA gives the scalar path's bits.
+//! Winograd F(2×2, 3×3) transforms: the arithmetic written once (`transforms!`) over each
+//! ISA's vector type, loads and stores (AVX-512, AVX2, and portable 16-lane arrays, the
+//! scalar oracle and the AVX2 tail). No FMA, so every ISA gives the scalar path's bits.
 #![allow(non_snake_case)]
 
 use super::elem::Elem;
@@ -9,78 +9,6 @@ use crate::engine::threads::SyncPtr;
 
 /// Tiles per task (rows of each of the 16 GEMMs).
 pub const TILES: usize = 32;
-
-const LANES: usize = 16;
-type Lanes = [f32; LANES];
-
-#[inline(always)]
-fn add(a: &Lanes, b: &Lanes) -> Lanes {
-    std::array::from_fn(|l| a[l] + b[l])
-}
-
-#[inline(always)]
-fn sub(a: &Lanes, b: &Lanes) -> Lanes {
-    std::array::from_fn(|l| a[l] - b[l])
-}
-
-/// `src` (at most 16 values) into the first lanes: a full group as a fixed-size copy (two
-/// vector moves), not a `memcpy` call of run-time length.
-#[inline(always)]
-fn copy_lanes(dst: &mut Lanes, src: &[f32]) {
-    match <&Lanes>::try_from(src) {
-        Ok(full) => *dst = *full,
-        Err(_) => dst[..src.len()].copy_from_slice(src),
-    }
-}
-
-/// The first `dst.len()` (at most 16) lanes into `dst`.
-#[inline(always)]
-fn copy_out(dst: &mut [f32], src: &Lanes) {
-    if let Ok(full) = <&mut Lanes>::try_from(&mut *dst) {
-        *full = *src;
-    } else {
-        let n = dst.len();
-        dst.copy_from_slice(&src[..n]);
-    }
-}
-
-/// `Bᵀ d B` on 16 channels: `d[r·4 + c]` is input row r, column c.
-#[inline(always)]
-fn input_tile(d: &[Lanes; 16]) -> [Lanes; 16] {
-    let mut r = [[0f32; LANES]; 16];
-    for c in 0..4 {
-        r[c] = sub(&d[c], &d[8 + c]);
-        r[4 + c] = add(&d[4 + c], &d[8 + c]);
-        r[8 + c] = sub(&d[8 + c], &d[4 + c]);
-        r[12 + c] = sub(&d[4 + c], &d[12 + c]);
-    }
-    let mut v = [[0f32; LANES]; 16];
-    for row in 0..4 {
-        let q = &r[row * 4..row * 4 + 4];
-        v[row * 4] = sub(&q[0], &q[2]);
-        v[row * 4 + 1] = add(&q[1], &q[2]);
-        v[row * 4 + 2] = sub(&q[2], &q[1]);
-        v[row * 4 + 3] = sub(&q[1], &q[3]);
-    }
-    v
-}
-
-/// `Aᵀ m A` on 16 channels: the 2×2 outputs, row-major.
-#[inline(always)]
-fn output_tile(m: &[Lanes; 16]) -> [Lanes; 4] {
-    let mut t0 = [[0f32; LANES]; 4];
-    let mut t1 = [[0f32; LANES]; 4];
-    for c in 0..4 {
-        t0[c] = add(&add(&m[c], &m[4 + c]), &m[8 + c]);
-        t1[c] = sub(&sub(&m[4 + c], &m[8 + c]), &m[12 + c]);
-    }
-    [
-        add(&add(&t0[0], &t0[1]), &t0[2]),
-        sub(&sub(&t0[1], &t0[2]), &t0[3]),
-        add(&add(&t1[0], &t1[1]), &t1[2]),
-        sub(&sub(&t1[1], &t1[2]), &t1[3]),
-    ]
-}
 
 /// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[16][TILES][cin]`;
 /// half inputs are widened into `rows` (`32 × cin`: widened, then gathered) first.
@@ -124,26 +52,17 @@ fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usi
         }
         // SAFETY: REG is set only by the instantiations of these ISAs; every `d[k]` holds
         // `cin` floats and `v` 16 planes of `TILES × cin`.
-        #[allow(unused_mut)]
-        let mut c0 = 0;
-        #[cfg(target_arch = "x86_64")]
-        match REG {
-            16 => c0 = unsafe { avx512::input_tile(&d, cin, v.as_mut_ptr().add(i * cin), TILES * cin) },
-            8 => c0 = unsafe { avx2::input_tile(&d, cin, v.as_mut_ptr().add(i * cin), TILES * cin) },
-            _ => {}
-        }
-        while c0 < cin {
-            let n = LANES.min(cin - c0);
-            let mut e = [[0f32; LANES]; 16];
-            for k in 0..16 {
-                copy_lanes(&mut e[k], &d[k][c0..c0 + n]);
+        unsafe {
+            let dst = v.as_mut_ptr().add(i * cin);
+            #[allow(unused_mut)]
+            let mut c0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            match REG {
+                16 => c0 = avx512::input_tile(&d, 0, cin, dst, TILES * cin),
+                8 => c0 = avx2::input_tile(&d, 0, cin, dst, TILES * cin),
+                _ => {}
             }
-            let out = input_tile(&e);
-            for (xi, o) in out.iter().enumerate() {
-                let dst = (xi * TILES + i) * cin + c0;
-                copy_out(&mut v[dst..dst + n], o);
-            }
-            c0 += n;
+            portable::input_tile(&d, c0, cin, dst, TILES * cin);
         }
     }
 }
@@ -161,27 +80,16 @@ unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: 
         let (ty, tx) = (t / tw, t % tw);
         // SAFETY: REG is set only by the instantiations of these ISAs; `m` holds 16 planes
         // of `TILES × cout`, `tile` four rows of `cout`.
+        let src = m.as_ptr().add(i * cout);
         #[allow(unused_mut)]
         let mut c0 = 0;
         #[cfg(target_arch = "x86_64")]
         match REG {
-            16 => c0 = avx512::output_tile(m.as_ptr().add(i * cout), TILES * cout, cout, tile.as_mut_ptr()),
-            8 => c0 = avx2::output_tile(m.as_ptr().add(i * cout), TILES * cout, cout, tile.as_mut_ptr()),
+            16 => c0 = avx512::output_tile(src, TILES * cout, 0, cout, tile.as_mut_ptr()),
+            8 => c0 = avx2::output_tile(src, TILES * cout, 0, cout, tile.as_mut_ptr()),
             _ => {}
         }
-        while c0 < cout {
-            let n = LANES.min(cout - c0);
-            let mut g = [[0f32; LANES]; 16];
-            for (k, gk) in g.iter_mut().enumerate() {
-                let src = (k * TILES + i) * cout + c0;
-                copy_lanes(gk, &m[src..src + n]);
-            }
-            let out = output_tile(&g);
-            for (q, o) in out.iter().enumerate() {
-                copy_out(&mut tile[q * cout + c0..q * cout + c0 + n], o);
-            }
-            c0 += n;
-        }
+        portable::output_tile(src, TILES * cout, c0, cout, tile.as_mut_ptr());
         // Each row of the 2×2 tile is two neighbouring pixels: one read, one store.
         for r in 0..2 {
             let px = (2 * ty + r) * w + 2 * tx;
@@ -250,18 +158,18 @@ wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma", 8);
 #[cfg(target_arch = "x86_64")]
 wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f", 16);
 
-/// The transforms on whole registers, straight from the input rows to the 16 planes and
-/// back (the portable lanes above go through stack copies, which cost as much as the
-/// arithmetic): the same adds and subtracts in the same order, so the scalar path's bits.
-/// Each ISA module gives its vector type, loads, stores and whether the tail is masked
-/// (AVX-512) or left to the portable lanes (AVX2: the channels done are returned).
-macro_rules! register_transforms {
-    ($feat:literal) => {
+/// The transforms, straight from the input rows to the 16 planes and back (on registers
+/// in the SIMD modules; generic lanes copied through the stack cost as much as the
+/// arithmetic). Each module gives its vector type, `zero`, `add`, `sub`, loads and stores
+/// of `min(rest, LANES)` lanes, and whether a partial group is done (`MASKED`) or left to
+/// the portable module (AVX2); both functions start at channel `c0` and return the
+/// channels done.
+macro_rules! transforms {
+    ($(#[$attr:meta])*) => {
         /// `Bᵀ d B` of one tile: `d[r·4 + c]` is input row r, column c (`n` channels);
-        /// plane ξ is written at `v + ξ · plane`. Returns the channels done.
-        #[target_feature(enable = $feat)]
-        pub(super) unsafe fn input_tile(d: &[&[f32]; 16], n: usize, v: *mut f32, plane: usize) -> usize {
-            let mut c0 = 0;
+        /// plane ξ is written at `v + ξ · plane`.
+        $(#[$attr])*
+        pub(super) unsafe fn input_tile(d: &[&[f32]; 16], mut c0: usize, n: usize, v: *mut f32, plane: usize) -> usize {
             while c0 < n && (MASKED || c0 + LANES <= n) {
                 // Plain loops, not `array::from_fn`: a std function is not inlined into a
                 // `target_feature` one, and its arrays then go through memory.
@@ -289,10 +197,9 @@ macro_rules! register_transforms {
         }
 
         /// `Aᵀ m A` of one tile: plane k at `m + k · plane` (`n` channels); the four
-        /// outputs (row-major in the 2×2 tile) to `out + q · n`. Returns the channels done.
-        #[target_feature(enable = $feat)]
-        pub(super) unsafe fn output_tile(m: *const f32, plane: usize, n: usize, out: *mut f32) -> usize {
-            let mut c0 = 0;
+        /// outputs (row-major in the 2×2 tile) to `out + q · n`.
+        $(#[$attr])*
+        pub(super) unsafe fn output_tile(m: *const f32, plane: usize, mut c0: usize, n: usize, out: *mut f32) -> usize {
             while c0 < n && (MASKED || c0 + LANES <= n) {
                 let mut g = [zero(); 16];
                 for k in 0..16 {
@@ -352,7 +259,7 @@ mod avx512 {
     unsafe fn st(p: *mut f32, rest: usize, v: __m512) {
         _mm512_mask_storeu_ps(p, mask(rest), v)
     }
-    register_transforms!("avx512f");
+    transforms!(#[target_feature(enable = "avx512f")]);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -387,5 +294,42 @@ mod avx2 {
     unsafe fn st(p: *mut f32, _rest: usize, v: __m256) {
         _mm256_storeu_ps(p, v)
     }
-    register_transforms!("avx2,fma");
+    transforms!(#[target_feature(enable = "avx2,fma")]);
+}
+
+/// 16 lanes in arrays: the scalar ISA's path (the oracle) and the AVX2 tail.
+mod portable {
+    const LANES: usize = 16;
+    const MASKED: bool = true;
+    type V = [f32; LANES];
+
+    #[inline(always)]
+    fn zero() -> V {
+        [0.0; LANES]
+    }
+    #[inline(always)]
+    fn add(mut a: V, b: V) -> V {
+        for (x, y) in a.iter_mut().zip(b) {
+            *x += y;
+        }
+        a
+    }
+    #[inline(always)]
+    fn sub(mut a: V, b: V) -> V {
+        for (x, y) in a.iter_mut().zip(b) {
+            *x -= y;
+        }
+        a
+    }
+    #[inline(always)]
+    unsafe fn ld(p: *const f32, rest: usize) -> V {
+        let mut v = zero();
+        std::ptr::copy_nonoverlapping(p, v.as_mut_ptr(), rest.min(LANES));
+        v
+    }
+    #[inline(always)]
+    unsafe fn st(p: *mut f32, rest: usize, v: V) {
+        std::ptr::copy_nonoverlapping(v.as_ptr(), p, rest.min(LANES));
+    }
+    transforms!(#[inline(always)]);
 }
