@@ -93,44 +93,60 @@ proptest! {
                                  h in 1usize..6, w in 1usize..40, relu in any::<bool>(), seed in any::<u64>()) {
         // Even sides (the spec guarantees divisibility by the strides); rows up to 156 wide
         // span several of the convolution's pixel tasks, with left and right borders.
-        let (h, w) = (h * 4, w * 4);
-        let mut rng = SplitMix::new(seed);
-        let x = rand(cin * h * w, &mut rng, 1.0);
-        let wt = rand(cout * cin * k * k, &mut rng, 0.3);
-        let gamma = rand(cout, &mut rng, 0.5);
-        let beta = rand(cout, &mut rng, 0.5);
-        let mean = rand(cout, &mut rng, 0.2);
-        let var: Vec<f32> = (0..cout).map(|_| 0.5 + rng.uniform() as f32).collect();
-        let res = rand(cout * (h / stride) * (w / stride), &mut rng, 1.0);
-        // Reference: candle conv2d, BatchNorm with running statistics, residual, ReLU (NCHW).
-        let xt = Tensor::from_slice(&x, (1, cin, h, w), &Device::Cpu).unwrap();
-        let y = xt.conv2d(&Tensor::from_slice(&wt, (cout, cin, k, k), &Device::Cpu).unwrap(), k / 2, stride, 1, 1).unwrap();
-        let c = |v: &[f32]| Tensor::from_slice(v, (1, cout, 1, 1), &Device::Cpu).unwrap();
-        let scale = (c(&gamma) / (c(&var) + 1e-5).unwrap().sqrt().unwrap()).unwrap();
-        let y = (y.broadcast_sub(&c(&mean)).unwrap().broadcast_mul(&scale).unwrap().broadcast_add(&c(&beta)).unwrap()
-            + Tensor::from_slice(&res, (1, cout, h / stride, w / stride), &Device::Cpu).unwrap()).unwrap();
-        let y = if relu { y.relu().unwrap() } else { y };
-        // NCHW -> NHWC
-        let want: Vec<f32> = y.squeeze(0).unwrap().permute((1, 2, 0)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let mut tensors = BTreeMap::new();
-        tensors.insert("p.conv.weight".to_string(), (vec![cout, cin, k, k], wt.clone()));
-        for (n, v) in [("weight", &gamma), ("bias", &beta), ("running_mean", &mean), ("running_var", &var)] {
-            tensors.insert(format!("p.bn.{n}"), (vec![cout], v.clone()));
-        }
-        let weights = Weights { tensors };
-        let xn: Vec<f32> = (0..h * w).flat_map(|p| (0..cin).map(move |ch| (ch, p))).map(|(ch, p)| x[ch * h * w + p]).collect();
-        let rn: Vec<f32> = (0..(h / stride) * (w / stride)).flat_map(|p| (0..cout).map(move |ch| (ch, p))).map(|(ch, p)| res[ch * (h / stride) * (w / stride) + p]).collect();
-        for isa in Isa::available() {
-            for wino in [false, true] {
-                let kern = isa.kernels().unwrap();
-                let th = Threads::new(2).unwrap();
-                let conv = sam_runtime::engine::pack::Conv::<f32>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, relu, kern.gemm.nr, wino);
-                let sc = PerThread::new(2, || vec![0.0; ops::conv_scratch(&conv)]);
-                let mut out = vec![0.0; want.len()];
-                ops::conv(&kern, &th, &conv, &xn, h, w, &mut out, Some(&rn), relu, &sc);
-                let e = max_diff(&out, &want);
-                prop_assert!(e < 1e-3, "{:?} winograd {} {}x{}x{} k{} s{}: {}", isa, wino, cin, h, w, k, stride, e);
-            }
-        }
+        check_conv(cin, cout, k, stride, h * 4, w * 4, relu, seed)?;
+    }
+
+    /// Winograd F(4×4, 3×3) on any size (partial tiles at the right and bottom) and on
+    /// channel counts up to the shipped specs' 128, against candle.
+    #[test]
+    fn winograd_convolutions_match_candle_on_any_size(cin in 8usize..140, cout in 1usize..140, h in 1usize..14, w in 1usize..30,
+                                                      relu in any::<bool>(), seed in any::<u64>()) {
+        check_conv(cin, cout, 3, 1, h, w, relu, seed)?;
     }
 }
+
+/// One convolution (BatchNorm folded, residual, optional ReLU) of every ISA, direct and
+/// Winograd, against candle's conv2d.
+#[allow(clippy::too_many_arguments)]
+fn check_conv(cin: usize, cout: usize, k: usize, stride: usize, h: usize, w: usize, relu: bool, seed: u64) -> Result<(), TestCaseError> {
+    let mut rng = SplitMix::new(seed);
+    let x = rand(cin * h * w, &mut rng, 1.0);
+    let wt = rand(cout * cin * k * k, &mut rng, 0.3);
+    let gamma = rand(cout, &mut rng, 0.5);
+    let beta = rand(cout, &mut rng, 0.5);
+    let mean = rand(cout, &mut rng, 0.2);
+    let var: Vec<f32> = (0..cout).map(|_| 0.5 + rng.uniform() as f32).collect();
+    let res = rand(cout * (h / stride) * (w / stride), &mut rng, 1.0);
+    // Reference: candle conv2d, BatchNorm with running statistics, residual, ReLU (NCHW).
+    let xt = Tensor::from_slice(&x, (1, cin, h, w), &Device::Cpu).unwrap();
+    let y = xt.conv2d(&Tensor::from_slice(&wt, (cout, cin, k, k), &Device::Cpu).unwrap(), k / 2, stride, 1, 1).unwrap();
+    let c = |v: &[f32]| Tensor::from_slice(v, (1, cout, 1, 1), &Device::Cpu).unwrap();
+    let scale = (c(&gamma) / (c(&var) + 1e-5).unwrap().sqrt().unwrap()).unwrap();
+    let y = (y.broadcast_sub(&c(&mean)).unwrap().broadcast_mul(&scale).unwrap().broadcast_add(&c(&beta)).unwrap()
+        + Tensor::from_slice(&res, (1, cout, h / stride, w / stride), &Device::Cpu).unwrap()).unwrap();
+    let y = if relu { y.relu().unwrap() } else { y };
+    // NCHW -> NHWC
+    let want: Vec<f32> = y.squeeze(0).unwrap().permute((1, 2, 0)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let mut tensors = BTreeMap::new();
+    tensors.insert("p.conv.weight".to_string(), (vec![cout, cin, k, k], wt.clone()));
+    for (n, v) in [("weight", &gamma), ("bias", &beta), ("running_mean", &mean), ("running_var", &var)] {
+        tensors.insert(format!("p.bn.{n}"), (vec![cout], v.clone()));
+    }
+    let weights = Weights { tensors };
+    let xn: Vec<f32> = (0..h * w).flat_map(|p| (0..cin).map(move |ch| (ch, p))).map(|(ch, p)| x[ch * h * w + p]).collect();
+    let rn: Vec<f32> = (0..(h / stride) * (w / stride)).flat_map(|p| (0..cout).map(move |ch| (ch, p))).map(|(ch, p)| res[ch * (h / stride) * (w / stride) + p]).collect();
+    for isa in Isa::available() {
+        for wino in [false, true] {
+            let kern = isa.kernels().unwrap();
+            let th = Threads::new(2).unwrap();
+            let conv = sam_runtime::engine::pack::Conv::<f32>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, relu, kern.gemm.nr, wino);
+            let sc = PerThread::new(2, || vec![0.0; ops::conv_scratch(&conv)]);
+            let mut out = vec![0.0; want.len()];
+            ops::conv(&kern, &th, &conv, &xn, h, w, &mut out, Some(&rn), relu, &sc);
+            let e = max_diff(&out, &want) / want.iter().fold(1f32, |a, v| a.max(v.abs()));
+            prop_assert!(e < common::tolerances::CONV_REL, "{:?} winograd {} {}x{}x{} k{} s{}: {}", isa, wino, cin, h, w, k, stride, e);
+        }
+    }
+    Ok(())
+}
+

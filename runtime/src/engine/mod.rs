@@ -87,7 +87,7 @@ pub struct EngineOptions {
     pub isa: Option<Isa>,
     /// 0: one thread per core.
     pub threads: usize,
-    /// Direct (implicit-GEMM) convolution everywhere instead of Winograd F(2×2, 3×3) for
+    /// Direct (implicit-GEMM) convolution everywhere instead of Winograd F(4×4, 3×3) for
     /// 3×3 stride-1 convolutions.
     pub direct_conv: bool,
 }

@@ -325,9 +325,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
     scratch: &PerThread<Vec<f32>>,
 ) {
     if let Some(wg) = &c.wino {
-        if h.is_multiple_of(2) && w.is_multiple_of(2) {
-            return wg.run(kern, th, x, h, w, &c.lin.bias, y, residual, relu, scratch);
-        }
+        return wg.run(kern, th, x, h, w, &c.lin.bias, y, residual, relu, scratch);
     }
     let (ho, wo) = (h / c.stride, w / c.stride);
     let (k, cin, cout, ks, st) = (c.lin.k, c.cin, c.cout, c.kernel, c.stride);

@@ -1,17 +1,20 @@
-//! Winograd F(2×2, 3×3) for 3×3 stride-1 convolutions: 16 GEMMs of `[tiles × Cin] ·
-//! [Cin × Cout]` replace 36 multiply-adds per 2×2 output tile with 16 (2.25× fewer),
-//! tile block by tile block, so the transformed input never exists for the whole image.
+//! Winograd F(4×4, 3×3) for 3×3 stride-1 convolutions: 36 GEMMs of `[tiles × Cin] ·
+//! [Cin × Cout]` replace 144 multiply-adds per 4×4 output tile with 36 (4× fewer; F(2×2)
+//! did 2.25×), tile block by tile block, so the transformed input never exists for the
+//! whole image. Partial tiles at the right and bottom edges are clipped: any size runs.
 //!
-//! `V = Bᵀ d B` (input 4×4), `U = G g Gᵀ` (weights, once at load), `Y = Aᵀ (U ⊙ V) A`.
+//! `V = Bᵀ d B` (input 6×6), `U = G g Gᵀ` (weights, once at load), `Y = Aᵀ (U ⊙ V) A`.
+//! `U` is 36 `Cin × Cout` matrices (2.4 MB at 128 → 128, past one core's L2): each task
+//! streams it once for `TILES` tiles, 16 FLOPs per byte.
 
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::{pack_b, packed_len, Elem, Kernels, Panels};
-pub use crate::kernels::winograd::TILES;
+pub use crate::kernels::winograd::{P, T, TILES};
 
 
 #[derive(Debug, Clone)]
 pub struct Winograd<W = f32> {
-    /// 16 packed `[cin × cout]` matrices `U_ξ`.
+    /// 36 packed `[cin × cout]` matrices `U_ξ`.
     packed: Vec<W>,
     plen: usize,
     cin: usize,
@@ -24,27 +27,34 @@ pub struct Winograd<W = f32> {
 impl<W: Elem> Winograd<W> {
     /// From folded weights `b[(ky·3 + kx)·cin + ci][co]`.
     pub fn new(b: &[f32], cin: usize, cout: usize, nr: usize) -> Self {
-        const G: [[f32; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
-        let mut u = vec![0f32; 16 * cin * cout];
+        const G: [[f64; 3]; 6] = [
+            [1.0 / 4.0, 0.0, 0.0],
+            [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+            [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+            [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+            [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+            [0.0, 0.0, 1.0],
+        ];
+        let mut u = vec![0f32; P * cin * cout];
         for ci in 0..cin {
             for co in 0..cout {
-                let g = |ky: usize, kx: usize| b[((ky * 3 + kx) * cin + ci) * cout + co];
-                for i in 0..4 {
-                    for j in 0..4 {
-                        let mut s = 0f32;
+                let g = |ky: usize, kx: usize| b[((ky * 3 + kx) * cin + ci) * cout + co] as f64;
+                for i in 0..6 {
+                    for j in 0..6 {
+                        let mut s = 0f64;
                         for ky in 0..3 {
                             for kx in 0..3 {
                                 s += G[i][ky] * g(ky, kx) * G[j][kx];
                             }
                         }
-                        u[((i * 4 + j) * cin + ci) * cout + co] = s;
+                        u[((i * 6 + j) * cin + ci) * cout + co] = s as f32;
                     }
                 }
             }
         }
         let plen = packed_len(cin, cout, nr);
-        let mut packed = vec![0f32; 16 * plen];
-        for xi in 0..16 {
+        let mut packed = vec![0f32; P * plen];
+        for xi in 0..P {
             pack_b(&mut packed[xi * plen..(xi + 1) * plen], &u[xi * cin * cout..], cin, cout, cout, nr);
         }
         Winograd { packed: packed.iter().map(|&v| W::from_f32(v)).collect(), plen, cin, cout, nr, zeros: vec![0.0; cin] }
@@ -58,10 +68,10 @@ impl<W: Elem> Winograd<W> {
     /// Scratch floats per task: transformed inputs and products, widened input rows, one
     /// output tile and a residual row.
     pub fn scratch(&self) -> usize {
-        16 * TILES * (self.cin + self.cout) + 32 * self.cin + 6 * self.cout
+        P * TILES * (self.cin + self.cout) + 2 * P * self.cin + (T * T + T) * self.cout
     }
 
-    /// `y = act(conv(x) + bias (+ residual))`, NHWC, `h` and `w` even.
+    /// `y = act(conv(x) + bias (+ residual))`, NHWC.
     #[allow(clippy::too_many_arguments)]
     pub fn run<X: Elem, Y: Elem>(
         &self,
@@ -77,7 +87,7 @@ impl<W: Elem> Winograd<W> {
         scratch: &PerThread<Vec<f32>>,
     ) {
         let (cin, cout) = (self.cin, self.cout);
-        let (th_, tw) = (h / 2, w / 2);
+        let (th_, tw) = (h.div_ceil(T), w.div_ceil(T));
         let tiles = th_ * tw;
         let yp = SyncPtr::new(y);
         let zeros = &self.zeros;
@@ -86,16 +96,16 @@ impl<W: Elem> Winograd<W> {
             let p = t1 - t0;
             // SAFETY: one task per slot at a time.
             let buf = unsafe { scratch.get(slot) };
-            let (v, rest) = buf.split_at_mut(16 * TILES * cin);
-            let (m, rest) = rest.split_at_mut(16 * TILES * cout);
-            let (rows, obuf) = rest.split_at_mut(32 * cin);
+            let (v, rest) = buf.split_at_mut(P * TILES * cin);
+            let (m, rest) = rest.split_at_mut(P * TILES * cout);
+            let (rows, obuf) = rest.split_at_mut(2 * P * cin);
             (X::wino_input(kern))(kern, x, h, w, cin, tw, t0, t1, zeros, rows, v);
-            for xi in 0..16 {
+            for xi in 0..P {
                 let panels = Panels::new(&self.packed[xi * self.plen..(xi + 1) * self.plen], cin, cout, self.nr);
                 kern.gemm.run(p, &v[xi * TILES * cin..], cin, panels, &mut m[xi * TILES * cout..], cout, false);
             }
             // SAFETY: tiles t0..t1 (their output pixels) belong to this task only.
-            unsafe { (Y::wino_output(kern))(kern, m, cout, w, tw, t0, t1, bias, residual, relu, yp, obuf) };
+            unsafe { (Y::wino_output(kern))(kern, m, cout, h, w, tw, t0, t1, bias, residual, relu, yp, obuf) };
         });
     }
 }

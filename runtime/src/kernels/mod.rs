@@ -126,7 +126,7 @@ pub struct Kernels {
     /// f32 → half slice conversion (round to nearest even), the half variant's stores; its
     /// loads widen with `gemm.h2f`.
     pub f2h: elem::F2H,
-    /// Winograd F(2×2, 3×3) input and output transforms of a block of tiles.
+    /// Winograd F(4×4, 3×3) input and output transforms of a block of tiles.
     pub wino_input: winograd::InputFn<f32>,
     pub wino_output: winograd::OutputFn<f32>,
     pub wino_input_h: winograd::InputFn<f16>,

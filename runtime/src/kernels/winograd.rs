@@ -1,37 +1,44 @@
-//! Winograd F(2×2, 3×3) transforms: the arithmetic written once (`transforms!`) over each
-//! ISA's vector type, loads and stores (AVX-512, AVX2, and portable 16-lane arrays, the
-//! scalar oracle and the AVX2 tail). No FMA, so every ISA gives the scalar path's bits.
+//! Winograd F(4×4, 3×3) transforms (Lavin's points 0, ±1, ±2): the arithmetic written
+//! once (`transforms!`) over each ISA's vector type, loads and stores (AVX-512, AVX2, and
+//! portable 16-lane arrays, the scalar oracle and the AVX2 tail). Multiplications by the
+//! constants and additions, never fused, so every ISA gives the scalar path's bits.
 #![allow(non_snake_case)]
 
 use super::elem::Elem;
 use super::Kernels;
 use crate::engine::threads::SyncPtr;
 
-/// Tiles per task (rows of each of the 16 GEMMs).
+/// Tiles per task (rows of each of the 36 GEMMs).
 pub const TILES: usize = 32;
+/// Output tile side; an input tile is `T + 2` on a side.
+pub const T: usize = 4;
+/// Input tile positions, and planes (element-wise GEMMs) per tile.
+pub const P: usize = 36;
 
-/// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[16][TILES][cin]`;
-/// half inputs are widened into `rows` (`32 × cin`: widened, then gathered) first.
+/// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[36][TILES][cin]`;
+/// half inputs are widened into `rows` (`72 × cin`: widened, then gathered) first.
+/// Positions outside the image (padding, and past a partial tile at the right or bottom)
+/// read zeros.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usize, cin: usize, tw: usize, t0: usize, t1: usize, zeros: &[f32], rows: &mut [f32], v: &mut [f32]) {
     let xf = X::as_f32(x);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
-        let mut off: [Option<usize>; 16] = [None; 16];
-        for r in 0..4 {
-            let iy = (2 * ty + r) as isize - 1;
-            for c in 0..4 {
-                let ix = (2 * tx + c) as isize - 1;
+        let mut off: [Option<usize>; P] = [None; P];
+        for r in 0..6 {
+            let iy = (T * ty + r) as isize - 1;
+            for c in 0..6 {
+                let ix = (T * tx + c) as isize - 1;
                 if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
-                    off[r * 4 + c] = Some((iy as usize * w + ix as usize) * cin);
+                    off[r * 6 + c] = Some((iy as usize * w + ix as usize) * cin);
                 }
             }
         }
         if xf.is_none() {
-            // Gather the 16 positions in the storage type, widen them in one call.
-            let (wide, narrow) = rows.split_at_mut(16 * cin);
-            let g: &mut [X] = super::elem::view_as(narrow, 16 * cin);
+            // Gather the 36 positions in the storage type, widen them in one call.
+            let (wide, narrow) = rows.split_at_mut(P * cin);
+            let g: &mut [X] = super::elem::view_as(narrow, P * cin);
             for (pos, o) in off.iter().enumerate() {
                 let dst = &mut g[pos * cin..(pos + 1) * cin];
                 match *o {
@@ -42,7 +49,7 @@ fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usi
             X::load(k, g, wide);
         }
         let rows: &[f32] = rows;
-        let mut d: [&[f32]; 16] = [zeros; 16];
+        let mut d: [&[f32]; P] = [zeros; P];
         for (pos, dp) in d.iter_mut().enumerate() {
             *dp = match (off[pos], xf) {
                 (None, _) => zeros,
@@ -51,7 +58,7 @@ fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usi
             };
         }
         // SAFETY: REG is set only by the instantiations of these ISAs; every `d[k]` holds
-        // `cin` floats and `v` 16 planes of `TILES × cin`.
+        // `cin` floats and `v` 36 planes of `TILES × cin`.
         unsafe {
             let dst = v.as_mut_ptr().add(i * cin);
             #[allow(unused_mut)]
@@ -67,19 +74,20 @@ fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usi
     }
 }
 
-/// Output transform of `m[16][TILES][cout]` for tiles `t0..t1`, plus bias, residual, ReLU;
-/// each 2×2 tile goes through `buf` (`6 × cout`) and is stored row by row.
+/// Output transform of `m[36][TILES][cout]` for tiles `t0..t1`, plus bias, residual, ReLU;
+/// each 4×4 tile goes through `buf` (`20 × cout`) and is stored row by row, clipped to
+/// the `h × w` image.
 ///
 /// # Safety
 /// `y` points at the `[h·w × cout]` output and no other thread writes these tiles' pixels.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-    let (tile, res) = buf.split_at_mut(4 * cout);
+unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: usize, h: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+    let (tile, res) = buf.split_at_mut(T * T * cout);
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
-        // SAFETY: REG is set only by the instantiations of these ISAs; `m` holds 16 planes
-        // of `TILES × cout`, `tile` four rows of `cout`.
+        // SAFETY: REG is set only by the instantiations of these ISAs; `m` holds 36 planes
+        // of `TILES × cout`, `tile` sixteen rows of `cout`.
         let src = m.as_ptr().add(i * cout);
         #[allow(unused_mut)]
         let mut c0 = 0;
@@ -90,17 +98,18 @@ unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: 
             _ => {}
         }
         portable::output_tile(src, TILES * cout, c0, cout, tile.as_mut_ptr());
-        // Each row of the 2×2 tile is two neighbouring pixels: one read, one store.
-        for r in 0..2 {
-            let px = (2 * ty + r) * w + 2 * tx;
-            let vals = &mut tile[2 * r * cout..2 * (r + 1) * cout];
+        // Each row of the tile is up to four neighbouring pixels: one read, one store.
+        let cols = T.min(w - T * tx);
+        for r in 0..T.min(h - T * ty) {
+            let px = (T * ty + r) * w + T * tx;
+            let vals = &mut tile[T * r * cout..(T * r + cols) * cout];
             for px_vals in vals.chunks_exact_mut(cout) {
                 for (v, b) in px_vals.iter_mut().zip(bias) {
                     *v += b;
                 }
             }
             if let Some(rs) = residual {
-                let rs = super::elem::read(k, &rs[px * cout..(px + 2) * cout], res);
+                let rs = super::elem::read(k, &rs[px * cout..(px + cols) * cout], res);
                 for (v, b) in vals.iter_mut().zip(rs) {
                     *v += b;
                 }
@@ -110,13 +119,13 @@ unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: 
                     *v = v.max(0.0);
                 }
             }
-            Y::store(k, vals, y.slice(px * cout, 2 * cout));
+            Y::store(k, vals, y.slice(px * cout, cols * cout));
         }
     }
 }
 
 pub type InputFn<X> = fn(&Kernels, &[X], usize, usize, usize, usize, usize, usize, &[f32], &mut [f32], &mut [f32]);
-pub type OutputFn<Y> = unsafe fn(&Kernels, &[f32], usize, usize, usize, usize, usize, &[f32], Option<&[Y]>, bool, SyncPtr<Y>, &mut [f32]);
+pub type OutputFn<Y> = unsafe fn(&Kernels, &[f32], usize, usize, usize, usize, usize, usize, &[f32], Option<&[Y]>, bool, SyncPtr<Y>, &mut [f32]);
 
 macro_rules! wino_isa {
     ($input:ident, $output:ident, $feat:literal, $reg:literal) => {
@@ -135,8 +144,8 @@ macro_rules! wino_isa {
         /// As `output_block`.
         #[target_feature(enable = $feat)]
         #[allow(clippy::too_many_arguments)]
-        pub(crate) unsafe fn $output<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-            output_block::<Y, $reg>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
+        pub(crate) unsafe fn $output<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, h: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+            output_block::<Y, $reg>(k, m, cout, h, w, tw, t0, t1, bias, residual, relu, y, buf)
         }
     };
 }
@@ -149,8 +158,8 @@ pub(crate) fn wino_input__scalar<X: Elem>(k: &Kernels, x: &[X], h: usize, w: usi
 /// # Safety
 /// As `output_block`.
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn wino_output__scalar<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
-    output_block::<Y, 0>(k, m, cout, w, tw, t0, t1, bias, residual, relu, y, buf)
+pub(crate) unsafe fn wino_output__scalar<Y: Elem>(k: &Kernels, m: &[f32], cout: usize, h: usize, w: usize, tw: usize, t0: usize, t1: usize, bias: &[f32], residual: Option<&[Y]>, relu: bool, y: SyncPtr<Y>, buf: &mut [f32]) {
+    output_block::<Y, 0>(k, m, cout, h, w, tw, t0, t1, bias, residual, relu, y, buf)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -158,37 +167,64 @@ wino_isa!(wino_input__avx2, wino_output__avx2, "avx2,fma", 8);
 #[cfg(target_arch = "x86_64")]
 wino_isa!(wino_input__avx512, wino_output__avx512, "avx512f", 16);
 
-/// The transforms, straight from the input rows to the 16 planes and back (on registers
+/// The transforms, straight from the input rows to the 36 planes and back (on registers
 /// in the SIMD modules; generic lanes copied through the stack cost as much as the
-/// arithmetic). Each module gives its vector type, `zero`, `add`, `sub`, loads and stores
-/// of `min(rest, LANES)` lanes, and whether a partial group is done (`MASKED`) or left to
-/// the portable module (AVX2); both functions start at channel `c0` and return the
-/// channels done.
+/// arithmetic). Each module gives its vector type, `zero`, `add`, `sub`, `mul` by a
+/// constant, loads and stores of `min(rest, LANES)` lanes, and whether a partial group is
+/// done (`MASKED`) or left to the portable module (AVX2); both functions start at channel
+/// `c0` and return the channels done.
 macro_rules! transforms {
     ($(#[$attr:meta])*) => {
-        /// `Bᵀ d B` of one tile: `d[r·4 + c]` is input row r, column c (`n` channels);
+        /// `Bᵀ d`, one column of six: rows 4 0 -5 0 1 0 / 0 -4 -4 1 1 0 / 0 4 -4 -1 1 0 /
+        /// 0 -2 -1 2 1 0 / 0 2 -1 -2 1 0 / 0 4 0 -5 0 1.
+        $(#[$attr])*
+        unsafe fn bt(d: [V; 6]) -> [V; 6] {
+            let a = sub(d[4], mul(d[2], 4.0));
+            let b = sub(d[3], mul(d[1], 4.0));
+            let c = sub(d[4], d[2]);
+            let e = mul(sub(d[3], d[1]), 2.0);
+            [
+                add(sub(mul(d[0], 4.0), mul(d[2], 5.0)), d[4]),
+                add(a, b),
+                sub(a, b),
+                add(c, e),
+                sub(c, e),
+                add(sub(mul(d[1], 4.0), mul(d[3], 5.0)), d[5]),
+            ]
+        }
+
+        /// `Aᵀ m`, one column of six: rows 1 1 1 1 1 0 / 0 1 -1 2 -2 0 / 0 1 1 4 4 0 /
+        /// 0 1 -1 8 -8 1.
+        $(#[$attr])*
+        unsafe fn at(m: [V; 6]) -> [V; 4] {
+            let (p, q) = (add(m[1], m[2]), sub(m[1], m[2]));
+            let (r, s) = (add(m[3], m[4]), sub(m[3], m[4]));
+            [add(add(m[0], p), r), add(q, mul(s, 2.0)), add(p, mul(r, 4.0)), add(add(q, mul(s, 8.0)), m[5])]
+        }
+
+        /// `Bᵀ d B` of one tile: `d[r·6 + c]` is input row r, column c (`n` channels);
         /// plane ξ is written at `v + ξ · plane`.
         $(#[$attr])*
-        pub(super) unsafe fn input_tile(d: &[&[f32]; 16], mut c0: usize, n: usize, v: *mut f32, plane: usize) -> usize {
+        pub(super) unsafe fn input_tile(d: &[&[f32]; 36], mut c0: usize, n: usize, v: *mut f32, plane: usize) -> usize {
             while c0 < n && (MASKED || c0 + LANES <= n) {
-                // Plain loops, not `array::from_fn`: a std function is not inlined into a
+                // Columns first (`Bᵀ d`), then each row of the result (`· B`). Plain loops,
+                // not `array::from_fn`: a std function is not inlined into a
                 // `target_feature` one, and its arrays then go through memory.
-                let mut e = [zero(); 16];
-                for k in 0..16 {
-                    e[k] = ld(d[k].as_ptr().add(c0), n - c0);
+                let mut t = [[zero(); 6]; 6];
+                for c in 0..6 {
+                    let mut col = [zero(); 6];
+                    for r in 0..6 {
+                        col[r] = ld(d[r * 6 + c].as_ptr().add(c0), n - c0);
+                    }
+                    let o = bt(col);
+                    for r in 0..6 {
+                        t[r][c] = o[r];
+                    }
                 }
-                let mut r = [zero(); 16];
-                for c in 0..4 {
-                    r[c] = sub(e[c], e[8 + c]);
-                    r[4 + c] = add(e[4 + c], e[8 + c]);
-                    r[8 + c] = sub(e[8 + c], e[4 + c]);
-                    r[12 + c] = sub(e[4 + c], e[12 + c]);
-                }
-                for row in 0..4 {
-                    let q = &r[row * 4..row * 4 + 4];
-                    let o = [sub(q[0], q[2]), add(q[1], q[2]), sub(q[2], q[1]), sub(q[1], q[3])];
+                for r in 0..6 {
+                    let o = bt(t[r]);
                     for (j, o) in o.into_iter().enumerate() {
-                        st(v.add((row * 4 + j) * plane + c0), n - c0, o);
+                        st(v.add((r * 6 + j) * plane + c0), n - c0, o);
                     }
                 }
                 c0 += LANES;
@@ -196,24 +232,27 @@ macro_rules! transforms {
             c0.min(n)
         }
 
-        /// `Aᵀ m A` of one tile: plane k at `m + k · plane` (`n` channels); the four
-        /// outputs (row-major in the 2×2 tile) to `out + q · n`.
+        /// `Aᵀ m A` of one tile: plane k at `m + k · plane` (`n` channels); the sixteen
+        /// outputs (row-major in the 4×4 tile) to `out + q · n`.
         $(#[$attr])*
         pub(super) unsafe fn output_tile(m: *const f32, plane: usize, mut c0: usize, n: usize, out: *mut f32) -> usize {
             while c0 < n && (MASKED || c0 + LANES <= n) {
-                let mut g = [zero(); 16];
-                for k in 0..16 {
-                    g[k] = ld(m.add(k * plane + c0), n - c0);
+                let mut t = [[zero(); 6]; 4];
+                for c in 0..6 {
+                    let mut col = [zero(); 6];
+                    for r in 0..6 {
+                        col[r] = ld(m.add((r * 6 + c) * plane + c0), n - c0);
+                    }
+                    let o = at(col);
+                    for r in 0..4 {
+                        t[r][c] = o[r];
+                    }
                 }
-                let mut t0 = [zero(); 4];
-                let mut t1 = [zero(); 4];
-                for c in 0..4 {
-                    t0[c] = add(add(g[c], g[4 + c]), g[8 + c]);
-                    t1[c] = sub(sub(g[4 + c], g[8 + c]), g[12 + c]);
-                }
-                let o = [add(add(t0[0], t0[1]), t0[2]), sub(sub(t0[1], t0[2]), t0[3]), add(add(t1[0], t1[1]), t1[2]), sub(sub(t1[1], t1[2]), t1[3])];
-                for (q, o) in o.into_iter().enumerate() {
-                    st(out.add(q * n + c0), n - c0, o);
+                for r in 0..4 {
+                    let o = at(t[r]);
+                    for (j, o) in o.into_iter().enumerate() {
+                        st(out.add((r * 4 + j) * n + c0), n - c0, o);
+                    }
                 }
                 c0 += LANES;
             }
@@ -227,7 +266,13 @@ mod avx512 {
     use std::arch::x86_64::*;
     const LANES: usize = 16;
     const MASKED: bool = true;
+    type V = __m512;
 
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn mul(a: __m512, c: f32) -> __m512 {
+        _mm512_mul_ps(a, _mm512_set1_ps(c))
+    }
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn mask(n: usize) -> __mmask16 {
@@ -267,7 +312,13 @@ mod avx2 {
     use std::arch::x86_64::*;
     const LANES: usize = 8;
     const MASKED: bool = false;
+    type V = __m256;
 
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn mul(a: __m256, c: f32) -> __m256 {
+        _mm256_mul_ps(a, _mm256_set1_ps(c))
+    }
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn zero() -> __m256 {
@@ -318,6 +369,13 @@ mod portable {
     fn sub(mut a: V, b: V) -> V {
         for (x, y) in a.iter_mut().zip(b) {
             *x -= y;
+        }
+        a
+    }
+    #[inline(always)]
+    fn mul(mut a: V, c: f32) -> V {
+        for x in a.iter_mut() {
+            *x *= c;
         }
         a
     }

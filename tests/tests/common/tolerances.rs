@@ -16,6 +16,11 @@ pub const WINDOW_TIE: f32 = 1e-3;
 /// SIMD GEMM vs an f64 reference, relative to `1 + |c|`, per sqrt(k). Worst observed: 7.8e-7 (AVX2/AVX-512), 5.7e-7 (scalar); grouped (convolution rows in place): 6.4e-7 (AVX2/AVX-512), 5.2e-7 (scalar).
 pub const GEMM_REL_PER_SQRT_K: f64 = 4e-5;
 
+/// Convolution + folded BatchNorm + residual vs candle, absolute over max(1, max |y|).
+/// Worst observed (500 cases each): 1.4e-5 for Winograd F(4×4, 3×3) (its points ±2 and
+/// 1/24 weights amplify rounding; F(2×2) measured 1.5e-6), 1.7e-6 for the direct path.
+pub const CONV_REL: f32 = 1e-4;
+
 /// The softmax exponential (`exp_sub_sum`) vs libm, relative, on a 200,001-point sweep of
 /// [-87, 88]: `EXP_REL + EXP_REL_PER_X · |x|` (the polynomial's 1.9e-7, plus the rounding of
 /// `x log2 e`, 2^-24 · ln 2 · |x| log2 e = 6e-8 · |x|). Worst observed: 0.85 of the bound.
