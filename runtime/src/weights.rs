@@ -83,6 +83,27 @@ impl Weights {
         Weights::from_bytes(spec, &bytes)
     }
 
+    /// The element-wise mean of weight sets of one spec (checkpoint averaging, BatchNorm
+    /// statistics included); `None` if `all` is empty or their names or shapes differ.
+    pub fn mean(all: &[Weights]) -> Option<Weights> {
+        let first = all.first()?;
+        let same = |w: &Weights| w.tensors.len() == first.tensors.len() && w.tensors.iter().zip(&first.tensors).all(|(a, b)| a.0 == b.0 && a.1 .0 == b.1 .0);
+        if !all.iter().all(same) {
+            return None;
+        }
+        let mut sum: BTreeMap<String, (Vec<usize>, Vec<f64>)> =
+            first.tensors.iter().map(|(n, (s, v))| (n.clone(), (s.clone(), vec![0.0; v.len()]))).collect();
+        for w in all {
+            for ((_, acc), (_, (_, v))) in sum.values_mut().zip(&w.tensors) {
+                for (a, x) in acc.iter_mut().zip(v) {
+                    *a += *x as f64;
+                }
+            }
+        }
+        let n = all.len() as f64;
+        Some(Weights { tensors: sum.into_iter().map(|(k, (s, v))| (k, (s, v.into_iter().map(|a| (a / n) as f32).collect()))).collect() })
+    }
+
     /// Serialise as safetensors, with the spec name in the metadata.
     pub fn to_bytes(&self, spec_name: &str) -> Result<Vec<u8>, WeightsError> {
         let meta: HashMap<String, String> = [("spec".to_string(), spec_name.to_string())].into();

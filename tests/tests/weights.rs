@@ -32,6 +32,25 @@ fn round_trip_gives_identical_outputs() {
 }
 
 #[test]
+fn mean_of_weight_sets_is_element_wise() {
+    let spec = common::tiny_spec(128);
+    let (a, b, c) = (weights::init(&spec, 1), weights::init(&spec, 2), weights::init(&spec, 3));
+    let m = Weights::mean(&[a.clone(), b.clone(), c.clone()]).unwrap();
+    for (name, (shape, v)) in &m.tensors {
+        assert_eq!(shape, &a.tensors[name].0);
+        for (i, x) in v.iter().enumerate() {
+            let want = (a.tensors[name].1[i] as f64 + b.tensors[name].1[i] as f64 + c.tensors[name].1[i] as f64) / 3.0;
+            assert!((*x as f64 - want).abs() <= 1e-7 * (1.0 + want.abs()), "{name}[{i}]: {x} vs {want}");
+        }
+    }
+    assert_eq!(Weights::mean(&[a.clone()]).unwrap(), a);
+    assert!(Weights::mean(&[]).is_none());
+    let mut odd = b.clone();
+    odd.tensors.pop_last();
+    assert!(Weights::mean(&[a, odd]).is_none(), "sets with different tensors have no mean");
+}
+
+#[test]
 fn missing_extra_and_misshaped_tensors_are_reported_together() {
     let spec = common::tiny_spec(128);
     let mut w = weights::init(&spec, 1);

@@ -99,6 +99,16 @@ enum WeightsCommand {
         #[arg(long, default_value = "sam-tiny")]
         spec: String,
     },
+    /// The element-wise mean of several weight files of one spec (checkpoint averaging,
+    /// BatchNorm statistics included): smooths the step-to-step swings of a run's end.
+    Average {
+        #[arg(required = true, num_args = 2..)]
+        inputs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "sam-tiny")]
+        spec: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -621,6 +631,16 @@ fn run(cli: Cli) -> Result<(), String> {
             }
             w.save(&spec.name, &out).map_err(|e| e.to_string())?;
             println!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Weights { command: WeightsCommand::Average { inputs, out, spec } } => {
+            use sam_runtime::weights::Weights;
+            let spec = load_spec(&spec)?;
+            let all = inputs.iter().map(|p| Weights::load(&spec, p).map_err(|e| e.to_string())).collect::<Result<Vec<_>, _>>()?;
+            // Weights::load checked every file against the spec's schema: same names and shapes.
+            let mean = Weights::mean(&all).ok_or("the weight files differ in their tensors")?;
+            mean.save(&spec.name, &out).map_err(|e| e.to_string())?;
+            println!("wrote {} (mean of {})", out.display(), inputs.len());
             Ok(())
         }
     }
