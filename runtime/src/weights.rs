@@ -91,17 +91,21 @@ impl Weights {
         if !all.iter().all(same) {
             return None;
         }
-        let mut sum: BTreeMap<String, (Vec<usize>, Vec<f64>)> =
-            first.tensors.iter().map(|(n, (s, v))| (n.clone(), (s.clone(), vec![0.0; v.len()]))).collect();
-        for w in all {
-            for ((_, acc), (_, (_, v))) in sum.values_mut().zip(&w.tensors) {
-                for (a, x) in acc.iter_mut().zip(v) {
-                    *a += *x as f64;
-                }
-            }
-        }
         let n = all.len() as f64;
-        Some(Weights { tensors: sum.into_iter().map(|(k, (s, v))| (k, (s, v.into_iter().map(|a| (a / n) as f32).collect()))).collect() })
+        let tensors = first
+            .tensors
+            .iter()
+            .map(|(name, (shape, v))| {
+                let mut acc = vec![0f64; v.len()];
+                for w in all {
+                    for (a, x) in acc.iter_mut().zip(&w.tensors[name].1) {
+                        *a += *x as f64;
+                    }
+                }
+                (name.clone(), (shape.clone(), acc.into_iter().map(|a| (a / n) as f32).collect()))
+            })
+            .collect();
+        Some(Weights { tensors })
     }
 
     /// Serialise as safetensors, with the spec name in the metadata.
