@@ -73,3 +73,39 @@ fn resuming_gives_the_same_next_loss() {
     assert!(Trainer::resume(&spec, config(Phase::Refine), &ckpt).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn learning_rate_warms_up_decays_and_restarts() {
+    let mut c = Config::new(Phase::Match);
+    c.lr = 3e-4;
+    c.lr_floor = 3e-5;
+    c.warmup = 10;
+    c.decay = 100;
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs().max(1e-30);
+    assert!(close(c.lr_at(0), 3e-5), "first warm-up step is lr / warmup");
+    assert!(close(c.lr_at(10), 3e-4), "peak after warm-up");
+    // Halfway through the decay the rate is the geometric mean of peak and floor.
+    assert!(close(c.lr_at(60), (3e-4f64 * 3e-5).sqrt()));
+    assert!(close(c.lr_at(110), 3e-5) && close(c.lr_at(5_000), 3e-5), "floor after the decay");
+    c.restart = 1_000;
+    assert!(close(c.lr_at(999), 3e-5), "before the restart: still the first schedule's floor");
+    assert!(close(c.lr_at(1_000), 3e-5) && close(c.lr_at(1_010), 3e-4), "warm-up again from the restart");
+    assert!(close(c.lr_at(1_060), (3e-4f64 * 3e-5).sqrt()));
+}
+
+#[test]
+fn wider_warps_still_give_valid_pairs() {
+    use sam_runtime::train::synth::make_pair;
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    for warp in [0.5, 1.0, 2.0, 3.0] {
+        for seed in 0..20 {
+            let p = make_pair(&spec, &photos, 64, 48, 64, warp, seed);
+            assert!(p.queries.len() >= 16 && p.queries.len() == p.truth.len());
+            for (q, t) in p.queries.iter().zip(&p.truth) {
+                assert!(q[0] < 64 && q[1] < 48, "query {q:?} outside the source");
+                assert!(t.iter().all(|v| v.is_finite()) && t[0] >= 0.0 && t[1] >= 0.0 && t[0] <= 63.0 && t[1] <= 47.0, "truth {t:?}");
+            }
+        }
+    }
+}

@@ -211,6 +211,14 @@ struct TrainArgs {
     /// Peak learning rate (default: 1e-3 refine, 3e-4 match).
     #[arg(long)]
     lr: Option<f64>,
+    /// Restart the matcher's warm-up and decay at this step (a warm restart after the first
+    /// schedule reached its floor).
+    #[arg(long, default_value_t = 0)]
+    restart_at: u64,
+    /// Strength of the synthetic target warp: 1 = rotations to ±23°, relative scale
+    /// 0.75-1.35; 2 = ±46°, 0.56-1.8 (nearer the evaluation's harder pairs).
+    #[arg(long, default_value_t = 1.0)]
+    warp: f64,
     #[arg(long, default_value_t = 200)]
     checkpoint_every: u64,
 }
@@ -252,6 +260,11 @@ fn train(a: TrainArgs) -> Result<(), String> {
     if let Some(lr) = a.lr {
         cfg.lr = lr;
     }
+    if !(a.warp.is_finite() && a.warp > 0.0 && a.warp <= 4.0) {
+        return Err(format!("--warp must be in (0, 4], not {}", a.warp));
+    }
+    cfg.warp = a.warp;
+    cfg.restart = a.restart_at;
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let ckpt = a.out.join(format!("{}.ckpt.safetensors", phase.as_str()));
     let photos = Photos::load_dir(&a.photos)?;

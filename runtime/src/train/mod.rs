@@ -68,6 +68,11 @@ pub struct Config {
     /// Steps over which the rate decays exponentially from `lr` to `lr_floor`.
     pub decay: u64,
     pub lr_floor: f64,
+    /// Step at which warm-up and decay start (a warm restart when resuming past the first
+    /// schedule's floor).
+    pub restart: u64,
+    /// Strength of the synthetic target warp (1 = the default range; see `synth::Warp`).
+    pub warp: f64,
 }
 
 impl Config {
@@ -82,6 +87,8 @@ impl Config {
             warmup: 500,
             decay: 30_000,
             lr_floor: 3e-5,
+            restart: 0,
+            warp: 1.0,
         }
     }
 
@@ -89,6 +96,7 @@ impl Config {
         match self.phase {
             Phase::Refine => self.lr,
             Phase::Match => {
+                let step = step.saturating_sub(self.restart);
                 if step < self.warmup {
                     self.lr * (step + 1) as f64 / self.warmup as f64
                 } else {
@@ -144,7 +152,7 @@ impl Trainer {
     /// The pair of a step: a pure function of the seed and the step.
     pub fn pair(&self, photos: &Photos, step: u64) -> Pair {
         let seed = self.cfg.seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x5a5a;
-        make_pair(&self.spec, photos, self.cfg.width, self.cfg.height, self.cfg.queries, seed)
+        make_pair(&self.spec, photos, self.cfg.width, self.cfg.height, self.cfg.queries, self.cfg.warp, seed)
     }
 
     /// The loss of one pair; BatchNorm statistics of the pass go to `bn`.

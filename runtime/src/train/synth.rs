@@ -203,7 +203,11 @@ fn render(spec: &Spec, img: &RgbImage, to_photo: &Homography, width: usize, heig
 }
 
 /// A random pair with at most `queries` queries (at least a quarter of them valid).
-pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, seed: u64) -> Pair {
+/// `warp` scales the target's random warp: rotation up to ±0.4·warp rad, relative scale
+/// log-uniform over warp × [ln 0.75, ln 1.35], corner jitter ±0.15·warp of the crop (capped at
+/// ±0.25). 1 is the range the matcher was first trained on; larger values reach the scale and
+/// viewpoint changes of the evaluation's harder pairs.
+pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, warp: f64, seed: u64) -> Pair {
     let mut rng = SplitMix::new(seed);
     loop {
         let img = &photos.images[(rng.next_u64() % photos.images.len() as u64) as usize];
@@ -215,13 +219,19 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
         let src_h: Homography = [s, 0.0, ox, 0.0, s, oy, 0.0, 0.0, 1.0];
         // Target: the crop's corners moved, rotated and rescaled about its centre.
         let (cx, cy) = (ox + cw / 2.0, oy + ch / 2.0);
-        let ang = (rng.uniform() - 0.5) * 0.8;
-        let sc = 0.75 + rng.uniform() * 0.6;
+        let ang = (rng.uniform() - 0.5) * 0.8 * warp;
+        // warp = 1 keeps the original linear draw so that old runs resume on the same pairs.
+        let sc = if warp == 1.0 {
+            0.75 + rng.uniform() * 0.6
+        } else {
+            (warp * (0.75f64.ln() + rng.uniform() * (1.35f64 / 0.75).ln())).exp()
+        };
+        let jitter = (0.3 * warp).min(0.5);
         let corners = [(0.0, 0.0), (width as f64, 0.0), (width as f64, height as f64), (0.0, height as f64)];
         let mut photo_pts = [(0.0, 0.0); 4];
         for (i, &(x, y)) in corners.iter().enumerate() {
             let (px, py) = (ox + x * s - cx, oy + y * s - cy);
-            let (jx, jy) = ((rng.uniform() - 0.5) * 0.3 * cw, (rng.uniform() - 0.5) * 0.3 * ch);
+            let (jx, jy) = ((rng.uniform() - 0.5) * jitter * cw, (rng.uniform() - 0.5) * jitter * ch);
             let (rx, ry) = (ang.cos() * px - ang.sin() * py, ang.sin() * px + ang.cos() * py);
             photo_pts[i] = (cx + sc * rx + jx, cy + sc * ry + jy);
         }
