@@ -43,7 +43,7 @@ fn mean_of_weight_sets_is_element_wise() {
             assert!((*x as f64 - want).abs() <= 1e-7 * (1.0 + want.abs()), "{name}[{i}]: {x} vs {want}");
         }
     }
-    assert_eq!(Weights::mean(&[a.clone()]).unwrap(), a);
+    assert_eq!(Weights::mean(std::slice::from_ref(&a)).unwrap(), a);
     assert!(Weights::mean(&[]).is_none());
     let mut odd = b.clone();
     odd.tensors.pop_last();
