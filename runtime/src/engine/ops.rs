@@ -393,6 +393,13 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
         if let Some(xf) = xf.filter(|_| i1 > i0) {
             let base = ((iy0 + ky0 as isize) as usize * w + (x0 + i0) * st - pad) * cin;
             let groups = ky1 - ky0;
+            // The task's input rows are first touched here; a row tile spans more than a
+            // 4 KiB page (12 pixels · stride · cin floats), where the hardware prefetcher
+            // stops, so fetch them all up front with many misses in flight.
+            let span = ((i1 - i0 - 1) * st + ks) * cin;
+            for g in 0..groups {
+                prefetch_l2(&xf[base + g * w * cin..base + g * w * cin + span]);
+            }
             kern.gemm.run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
         }
         for (i, row) in out.chunks_exact_mut(cout).enumerate() {
@@ -412,6 +419,18 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
             Y::store(kern, &tile[..n * cout], yt);
         }
     });
+}
+
+/// Ask for every cache line of `x` in L2 (a hint: no effect on results).
+#[inline]
+pub(crate) fn prefetch_l2(x: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    for i in (0..x.len()).step_by(16) {
+        // SAFETY: a prefetch of an address inside `x`; it never faults or writes.
+        unsafe { core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T1 }>(x.as_ptr().add(i) as *const i8) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = x;
 }
 
 /// Scratch floats a convolution task needs: patches (widened and gathered), an output
