@@ -4,7 +4,7 @@
 //! the engine selects once when it is built. The engine loops over layers; nothing here
 //! emits a monolithic forward.
 //!
-//! One emitter per node kind (`attention`, `linear`, `module`, `registry`), each rendering a template
+//! One emitter per node kind (`attention`, `conv`, `linear`, `module`, `registry`), each rendering a template
 //! from `templates/` and each with a golden test.
 //!
 //! ```text
@@ -12,6 +12,7 @@
 //! ```
 
 pub mod attention;
+pub mod conv;
 pub mod linear;
 pub mod module;
 pub mod registry;
@@ -56,15 +57,28 @@ pub const ISAS: [(&str, &str); 3] = [
 ];
 
 /// The templates, by file name (build scripts print `rerun-if-changed` for each).
-pub const TEMPLATES: [(&str, &str); 4] = [
+pub const TEMPLATES: [(&str, &str); 5] = [
     ("module.rs.tmpl", include_str!("../templates/module.rs.tmpl")),
     ("attention.rs.tmpl", include_str!("../templates/attention.rs.tmpl")),
     ("linear.rs.tmpl", include_str!("../templates/linear.rs.tmpl")),
+    ("conv.rs.tmpl", include_str!("../templates/conv.rs.tmpl")),
     ("registry.rs.tmpl", include_str!("../templates/registry.rs.tmpl")),
 ];
 
 pub fn template(name: &str) -> &'static str {
     TEMPLATES.iter().find(|(n, _)| *n == name).map(|(_, t)| *t).expect("known template")
+}
+
+/// The depth a GEMM of depth `k` is compiled for: `k` itself within one K block, the K block
+/// for a multiple of it (whole blocks), otherwise none (the dynamic depth).
+pub fn fixed_depth(k: usize) -> Option<usize> {
+    if k <= attention::MAX_FIXED_DEPTH {
+        Some(k)
+    } else if k.is_multiple_of(attention::MAX_FIXED_DEPTH) {
+        Some(attention::MAX_FIXED_DEPTH)
+    } else {
+        None
+    }
 }
 
 /// Substitute `{{key}}` placeholders; every placeholder must be given.

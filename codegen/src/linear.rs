@@ -3,8 +3,7 @@
 
 use sam_spec::StaticSizes;
 
-use crate::attention::MAX_FIXED_DEPTH;
-use crate::{render, template};
+use crate::{fixed_depth, render, template};
 
 /// The depths the spec's linear layers read: D (projections, a visual half reading both
 /// halves, the MLP's first layer), D/2 (a half reading one half), the MLP width F and F/2
@@ -25,14 +24,7 @@ pub fn emit(sizes: &StaticSizes, isa: &str, cfg: &str) -> String {
     let depths = depths(sizes);
     let mut arms = String::new();
     for &k in &depths {
-        // One K block of exactly k; a multiple of the K block runs whole blocks of it.
-        let fixed = if k <= MAX_FIXED_DEPTH {
-            k
-        } else if k.is_multiple_of(MAX_FIXED_DEPTH) {
-            MAX_FIXED_DEPTH
-        } else {
-            continue;
-        };
+        let Some(fixed) = fixed_depth(k) else { continue };
         arms.push_str(&format!(
             "            {k} => Gemm {{ kernel: micro::{isa}::kernel_k::<{fixed}>, kernel_h: micro::{isa}::kernel_hk::<{fixed}>, ..g }},\n"
         ));

@@ -3,7 +3,7 @@
 
 use sam_spec::{Spec, StaticSizes};
 
-use crate::{attention, linear, module_name, render, template, DType, ISAS};
+use crate::{attention, conv, linear, module_name, render, template, DType, ISAS};
 
 /// The program comment: the steps the engine runs per batch, with their sizes.
 fn program(spec: &Spec) -> String {
@@ -33,6 +33,7 @@ pub fn emit(spec: &Spec, dtype: DType) -> String {
     for (isa, cfg) in ISAS {
         kernels.push_str(&attention::emit(&sizes, dtype, isa, cfg));
         kernels.push_str(&linear::emit(&sizes, isa, cfg));
+        kernels.push_str(&conv::emit(spec, isa, cfg));
         let variant = match isa {
             "scalar" => "Scalar",
             "avx2" => "Avx2",
@@ -41,9 +42,10 @@ pub fn emit(spec: &Spec, dtype: DType) -> String {
         let arm_cfg = if cfg.is_empty() { String::new() } else { "#[cfg(target_arch = \"x86_64\")]\n            ".to_string() };
         let e = dtype.rust_type();
         arms.push_str(&format!(
-            "            {arm_cfg}Isa::{variant} => SpecKernels {{\n                attention_name: \"{name}\",\n                attn_in: {name}::<f32, {e}, f32>,\n                attn_self: {name}::<f32, f32, f32>,\n                attn_out: {name}::<{e}, f32, {e}>,\n                linear_gemm: {lin},\n            }},\n",
+            "            {arm_cfg}Isa::{variant} => SpecKernels {{\n                attention_name: \"{name}\",\n                attn_in: {name}::<f32, {e}, f32>,\n                attn_self: {name}::<f32, f32, f32>,\n                attn_out: {name}::<{e}, f32, {e}>,\n                linear_gemm: {lin},\n                conv_gemm: {conv},\n            }},\n",
             name = attention::name(&sizes, dtype, isa),
-            lin = linear::name(isa)
+            lin = linear::name(isa),
+            conv = conv::name(isa)
         ));
     }
     render(

@@ -127,11 +127,15 @@ const CONV: [(&str, usize, usize, usize, usize, usize, usize); 4] = [
 
 fn conv(c: &mut Criterion) {
     use std::collections::BTreeMap;
-    let kern = Isa::detect().kernels().unwrap();
+    let isa = Isa::detect();
     let th = Threads::new(0).unwrap();
     let mut g = c.benchmark_group("conv");
     g.sample_size(10);
     for &(name, h, w, cin, cout, k, stride) in &CONV {
+        // The GEMM an engine of the layer's spec runs: its depths fixed by the generator.
+        let mut kern = isa.kernels().unwrap();
+        let gen = if name.starts_with("sam-tiny") { sam_runtime::engine::compiled::sam_tiny_f32::kernels(isa) } else { sam_runtime::engine::compiled::sam_f32::kernels(isa) };
+        kern.conv_gemm = gen.conv_gemm;
         let x = rand(h * w * cin, 8);
         let wt = rand(cout * cin * k * k, 9);
         let mut t = BTreeMap::new();

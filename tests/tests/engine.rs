@@ -215,6 +215,42 @@ fn generated_linear_gemms_are_bit_identical_to_the_generic_ones() {
 }
 
 #[test]
+fn generated_conv_gemms_are_bit_identical_to_the_generic_ones() {
+    // sam-tiny's input widths: 1×1 convolutions (the grouped tile, one group) and Winograd
+    // GEMMs (the plain tile), on pixel counts with tails; three groups as well, as a 1 × k
+    // kernel row would run. The K loop's order is the same; only its trip count is a constant.
+    use sam_runtime::engine::compiled::sam_tiny_f32;
+    use sam_runtime::kernels::{pack_b, packed_len, Panels};
+    let mut rng = weights::SplitMix::new(6);
+    for isa in Isa::available() {
+        let g = isa.kernels().unwrap().gemm;
+        let sk = sam_tiny_f32::kernels(isa);
+        for (kg, groups) in [(16usize, 1usize), (32, 1), (64, 1), (64, 3)] {
+            let fixed = (sk.conv_gemm)(kg, g);
+            assert!(fixed.kernel_g as usize != g.kernel_g as usize && fixed.kernel as usize != g.kernel as usize, "{isa:?}: depth {kg} not specialised");
+            let k = kg * groups;
+            for (m, n) in [(1usize, 16usize), (13, 40), (64, 64)] {
+                // Rows `lda` apart, groups `gstride` apart: a convolution's layout.
+                let (lda, gstride) = (kg / 2 + 1, m * (kg / 2 + 1) + kg);
+                let a: Vec<f32> = (0..(m - 1) * lda + (groups - 1) * gstride + kg).map(|_| rng.normal() as f32).collect();
+                let b: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
+                let mut p = vec![0.0; packed_len(k, n, g.nr)];
+                pack_b(&mut p, &b, k, n, n, g.nr);
+                let (mut c1, mut c2) = (vec![0.0; m * n], vec![0.0; m * n]);
+                g.run_grouped(m, &a, lda, groups, kg, gstride, Panels::new(&p, k, n, g.nr), &mut c1, n, false);
+                fixed.run_grouped(m, &a, lda, groups, kg, gstride, Panels::new(&p, k, n, g.nr), &mut c2, n, false);
+                assert_eq!(c1, c2, "{isa:?} grouped {groups}x{kg}, {m}x{n}");
+                if groups == 1 {
+                    g.run(m, &a, lda, Panels::new(&p, k, n, g.nr), &mut c1, n, false);
+                    fixed.run(m, &a, lda, Panels::new(&p, k, n, g.nr), &mut c2, n, false);
+                    assert_eq!(c1, c2, "{isa:?} depth {kg}, {m}x{n}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn engine_structured_kernels_keep_positional_halves_bit_identical() {
     use sam_runtime::engine::ops::{self, AttnScratch};
     use sam_runtime::engine::pack::SLinear;

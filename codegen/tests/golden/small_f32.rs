@@ -58,6 +58,36 @@ pub mod small_f32 {
         }
     }
 
+    /// The GEMM of this spec's convolutions with each of their depths fixed at compile time
+    /// (scalar microkernels, plain and grouped): constant trip counts in the tile's K loop.
+    /// Depths: 1, 16, 32; any other keeps `g`.
+    pub fn conv_gemm__scalar(k: usize, g: Gemm) -> Gemm {
+        match k {
+            1 => Gemm {
+                kernel: micro::scalar::kernel_k::<1>,
+                kernel_h: micro::scalar::kernel_hk::<1>,
+                kernel_g: micro::scalar::kernel_gk::<1>,
+                kernel_gh: micro::scalar::kernel_ghk::<1>,
+                ..g
+            },
+            16 => Gemm {
+                kernel: micro::scalar::kernel_k::<16>,
+                kernel_h: micro::scalar::kernel_hk::<16>,
+                kernel_g: micro::scalar::kernel_gk::<16>,
+                kernel_gh: micro::scalar::kernel_ghk::<16>,
+                ..g
+            },
+            32 => Gemm {
+                kernel: micro::scalar::kernel_k::<32>,
+                kernel_h: micro::scalar::kernel_hk::<32>,
+                kernel_g: micro::scalar::kernel_gk::<32>,
+                kernel_gh: micro::scalar::kernel_ghk::<32>,
+                ..g
+            },
+            _ => g,
+        }
+    }
+
     /// Online-softmax attention, 2 heads of 32, f32 storage; the
     /// score tile's depth is fixed to 32 at compile time (avx2 microkernels).
     /// Queries, key/value panels and output are each f32 or f32 (`SpecKernels`).
@@ -89,6 +119,37 @@ pub mod small_f32 {
             32 => Gemm { kernel: micro::avx2::kernel_k::<32>, kernel_h: micro::avx2::kernel_hk::<32>, ..g },
             64 => Gemm { kernel: micro::avx2::kernel_k::<64>, kernel_h: micro::avx2::kernel_hk::<64>, ..g },
             128 => Gemm { kernel: micro::avx2::kernel_k::<128>, kernel_h: micro::avx2::kernel_hk::<128>, ..g },
+            _ => g,
+        }
+    }
+
+    /// The GEMM of this spec's convolutions with each of their depths fixed at compile time
+    /// (avx2 microkernels, plain and grouped): constant trip counts in the tile's K loop.
+    /// Depths: 1, 16, 32; any other keeps `g`.
+    #[cfg(target_arch = "x86_64")]
+    pub fn conv_gemm__avx2(k: usize, g: Gemm) -> Gemm {
+        match k {
+            1 => Gemm {
+                kernel: micro::avx2::kernel_k::<1>,
+                kernel_h: micro::avx2::kernel_hk::<1>,
+                kernel_g: micro::avx2::kernel_gk::<1>,
+                kernel_gh: micro::avx2::kernel_ghk::<1>,
+                ..g
+            },
+            16 => Gemm {
+                kernel: micro::avx2::kernel_k::<16>,
+                kernel_h: micro::avx2::kernel_hk::<16>,
+                kernel_g: micro::avx2::kernel_gk::<16>,
+                kernel_gh: micro::avx2::kernel_ghk::<16>,
+                ..g
+            },
+            32 => Gemm {
+                kernel: micro::avx2::kernel_k::<32>,
+                kernel_h: micro::avx2::kernel_hk::<32>,
+                kernel_g: micro::avx2::kernel_gk::<32>,
+                kernel_gh: micro::avx2::kernel_ghk::<32>,
+                ..g
+            },
             _ => g,
         }
     }
@@ -128,6 +189,37 @@ pub mod small_f32 {
         }
     }
 
+    /// The GEMM of this spec's convolutions with each of their depths fixed at compile time
+    /// (avx512 microkernels, plain and grouped): constant trip counts in the tile's K loop.
+    /// Depths: 1, 16, 32; any other keeps `g`.
+    #[cfg(target_arch = "x86_64")]
+    pub fn conv_gemm__avx512(k: usize, g: Gemm) -> Gemm {
+        match k {
+            1 => Gemm {
+                kernel: micro::avx512::kernel_k::<1>,
+                kernel_h: micro::avx512::kernel_hk::<1>,
+                kernel_g: micro::avx512::kernel_gk::<1>,
+                kernel_gh: micro::avx512::kernel_ghk::<1>,
+                ..g
+            },
+            16 => Gemm {
+                kernel: micro::avx512::kernel_k::<16>,
+                kernel_h: micro::avx512::kernel_hk::<16>,
+                kernel_g: micro::avx512::kernel_gk::<16>,
+                kernel_gh: micro::avx512::kernel_ghk::<16>,
+                ..g
+            },
+            32 => Gemm {
+                kernel: micro::avx512::kernel_k::<32>,
+                kernel_h: micro::avx512::kernel_hk::<32>,
+                kernel_g: micro::avx512::kernel_gk::<32>,
+                kernel_gh: micro::avx512::kernel_ghk::<32>,
+                ..g
+            },
+            _ => g,
+        }
+    }
+
     /// The kernel table of one ISA.
     pub fn kernels(isa: Isa) -> SpecKernels<f32> {
         match isa {
@@ -137,6 +229,7 @@ pub mod small_f32 {
                 attn_self: attn_online_f32_d32__scalar::<f32, f32, f32>,
                 attn_out: attn_online_f32_d32__scalar::<f32, f32, f32>,
                 linear_gemm: linear_gemm__scalar,
+                conv_gemm: conv_gemm__scalar,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => SpecKernels {
@@ -145,6 +238,7 @@ pub mod small_f32 {
                 attn_self: attn_online_f32_d32__avx2::<f32, f32, f32>,
                 attn_out: attn_online_f32_d32__avx2::<f32, f32, f32>,
                 linear_gemm: linear_gemm__avx2,
+                conv_gemm: conv_gemm__avx2,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => SpecKernels {
@@ -153,6 +247,7 @@ pub mod small_f32 {
                 attn_self: attn_online_f32_d32__avx512::<f32, f32, f32>,
                 attn_out: attn_online_f32_d32__avx512::<f32, f32, f32>,
                 linear_gemm: linear_gemm__avx512,
+                conv_gemm: conv_gemm__avx512,
             },
             #[allow(unreachable_patterns)]
             _ => SpecKernels::generic(),

@@ -51,6 +51,8 @@ pub struct SpecKernels<E> {
     pub attn_out: AttentionFn<E, f32, E>,
     /// The linear layers' GEMM for a depth (generated: the spec's depths fixed).
     pub linear_gemm: fn(usize, crate::kernels::Gemm) -> crate::kernels::Gemm,
+    /// The convolutions' GEMM for a depth (generated: the spec's depths fixed).
+    pub conv_gemm: fn(usize, crate::kernels::Gemm) -> crate::kernels::Gemm,
 }
 
 pub type AttentionFn<Q, P, O> =
@@ -64,6 +66,7 @@ impl<E: Elem> SpecKernels<E> {
             attn_self: ops::attention::<f32, f32, f32>,
             attn_out: ops::attention::<E, f32, E>,
             linear_gemm: crate::kernels::gemm::any_depth,
+            conv_gemm: crate::kernels::gemm::any_depth,
         }
     }
 }
@@ -216,6 +219,7 @@ impl<E: Elem> Engine<E> {
         let found = E::compiled().iter().find(|c| c.sizes == sizes);
         let sk = found.map_or_else(SpecKernels::generic, |c| (c.kernels)(isa));
         kern.linear_gemm = sk.linear_gemm;
+        kern.conv_gemm = sk.conv_gemm;
         Ok(Engine { spec: spec.clone(), kern, sk, compiled: found.map(|c| c.name), th, model })
     }
 

@@ -387,7 +387,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
         for (a, b) in [(0, i0), (i1, n)] {
             if b > a {
                 gather(a, b, patches, gathered);
-                kern.gemm.run(b - a, &patches[..(b - a) * k], k, pan, &mut out[a * cout..], cout, false);
+                (kern.conv_gemm)(k, kern.gemm).run(b - a, &patches[..(b - a) * k], k, pan, &mut out[a * cout..], cout, false);
             }
         }
         if let Some(xf) = xf.filter(|_| i1 > i0) {
@@ -400,7 +400,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
             for g in 0..groups {
                 prefetch_l2(&xf[base + g * w * cin..base + g * w * cin + span]);
             }
-            kern.gemm.run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
+            (kern.conv_gemm)(kg, kern.gemm).run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
         }
         for (i, row) in out.chunks_exact_mut(cout).enumerate() {
             for (v, b) in row.iter_mut().zip(&c.lin.bias) {
@@ -423,7 +423,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
 
 /// Ask for every cache line of `x` in L2 (a hint: no effect on results).
 #[inline]
-pub(crate) fn prefetch_l2(x: &[f32]) {
+fn prefetch_l2(x: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     for i in (0..x.len()).step_by(16) {
         // SAFETY: a prefetch of an address inside `x`; it never faults or writes.

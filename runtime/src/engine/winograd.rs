@@ -91,6 +91,7 @@ impl<W: Elem> Winograd<W> {
         let tiles = th_ * tw;
         let yp = SyncPtr::new(y);
         let zeros = &self.zeros;
+        let gemm = (kern.conv_gemm)(cin, kern.gemm);
         th.run(tiles.div_ceil(TILES), &|task, slot| {
             let (t0, t1) = (task * TILES, ((task + 1) * TILES).min(tiles));
             let p = t1 - t0;
@@ -102,7 +103,7 @@ impl<W: Elem> Winograd<W> {
             (X::wino_input(kern))(kern, x, h, w, cin, tw, t0, t1, zeros, rows, v);
             for xi in 0..P {
                 let panels = Panels::new(&self.packed[xi * self.plen..(xi + 1) * self.plen], cin, cout, self.nr);
-                kern.gemm.run(p, &v[xi * TILES * cin..], cin, panels, &mut m[xi * TILES * cout..], cout, false);
+                gemm.run(p, &v[xi * TILES * cin..], cin, panels, &mut m[xi * TILES * cout..], cout, false);
             }
             // SAFETY: tiles t0..t1 (their output pixels) belong to this task only.
             unsafe { (Y::wino_output(kern))(kern, m, cout, h, w, tw, t0, t1, bias, residual, relu, yp, obuf) };

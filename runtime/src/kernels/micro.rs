@@ -16,7 +16,8 @@ pub type MicroGFnH = unsafe fn(usize, usize, *const f32, usize, usize, *const f1
 use half::f16;
 
 /// Entry points of one ISA's tile: `kernel`/`kernel_k` on f32 panels, `kernel_h`/`kernel_hk`
-/// on half panels (`_k`: the depth fixed to `K` at compile time; `k` must equal it).
+/// on half panels, `kernel_g*` grouped (`k`: the depth fixed to `K` at compile time; `k` must
+/// equal it).
 macro_rules! entry_points {
     ($dispatch:ident) => {
         /// # Safety
@@ -47,6 +48,18 @@ macro_rules! entry_points {
         /// `g·k..(g+1)·k`.
         pub unsafe fn kernel_g(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
             $dispatch::<0, false>(groups, k, a, lda, gstride, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel_g`].
+        pub unsafe fn kernel_gk<const K: usize>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            debug_assert!(K == 0 || k == K);
+            $dispatch::<K, false>(groups, k, a, lda, gstride, p as *const u8, c, ldc, rows, cols, acc)
+        }
+        /// # Safety
+        /// As [`kernel_g`], `p` holding half values.
+        pub unsafe fn kernel_ghk<const K: usize>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const super::f16, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+            debug_assert!(K == 0 || k == K);
+            $dispatch::<K, true>(groups, k, a, lda, gstride, p as *const u8, c, ldc, rows, cols, acc)
         }
         /// # Safety
         /// As [`kernel_g`], `p` holding half values.

@@ -61,6 +61,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, kernel_g: micro::scalar::kernel_g, kernel_gh: micro::scalar::kernel_gh, h2f: elem::h2f__scalar },
                 linear_gemm: gemm::any_depth,
+                conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
                 row_max: e::row_max_f32__scalar,
@@ -76,6 +77,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, kernel_g: micro::avx2::kernel_g, kernel_gh: micro::avx2::kernel_gh, h2f: elem::h2f__avx2 },
                 linear_gemm: gemm::any_depth,
+                conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
                 row_max: e::row_max_f32__avx2,
@@ -91,6 +93,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, kernel_g: micro::avx512::kernel_g, kernel_gh: micro::avx512::kernel_gh, h2f: elem::h2f__avx512 },
                 linear_gemm: gemm::any_depth,
+                conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
                 row_max: e::row_max_f32__avx512,
@@ -115,6 +118,8 @@ pub struct Kernels {
     /// The GEMM a linear layer of depth `k` runs: `gemm` itself, or (set by an engine
     /// from its spec's generated kernels) a tile with that depth fixed at compile time.
     pub linear_gemm: fn(usize, Gemm) -> Gemm,
+    /// The same for a convolution's GEMM depth (a kernel row, a window or `cin`).
+    pub conv_gemm: fn(usize, Gemm) -> Gemm,
     /// `x[i] = exp(x[i] - max)`, returns the sum.
     pub exp_sub_sum: fn(&mut [f32], f32) -> f32,
     /// Largest element.
