@@ -21,7 +21,6 @@ pub fn depths(spec: &Spec) -> Vec<usize> {
             d.push(cin);
         }
     }
-    d.retain(|&k| k > 0);
     d.sort_unstable();
     d.dedup();
     d

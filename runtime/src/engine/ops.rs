@@ -334,6 +334,8 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
     // Output columns whose window stays inside the image horizontally.
     let (in_lo, in_hi) = ((pad.div_ceil(st)).min(wo), if w + pad >= ks { ((w + pad - ks) / st + 1).min(wo) } else { 0 });
     let segs = wo.div_ceil(PIX);
+    // The spec's generated GEMMs for a gathered window and a kernel row read in place.
+    let (gemm_win, gemm_row) = ((kern.conv_gemm)(k, kern.gemm), (kern.conv_gemm)(kg, kern.gemm));
     let yp = SyncPtr::new(y);
     th.run(ho * segs, &|t, slot| {
         let (oy, x0) = (t / segs, (t % segs) * PIX);
@@ -387,7 +389,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
         for (a, b) in [(0, i0), (i1, n)] {
             if b > a {
                 gather(a, b, patches, gathered);
-                (kern.conv_gemm)(k, kern.gemm).run(b - a, &patches[..(b - a) * k], k, pan, &mut out[a * cout..], cout, false);
+                gemm_win.run(b - a, &patches[..(b - a) * k], k, pan, &mut out[a * cout..], cout, false);
             }
         }
         if let Some(xf) = xf.filter(|_| i1 > i0) {
@@ -398,9 +400,10 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
             // stops, so fetch them all up front with many misses in flight.
             let span = ((i1 - i0 - 1) * st + ks) * cin;
             for g in 0..groups {
-                prefetch_l2(&xf[base + g * w * cin..base + g * w * cin + span]);
+                let row = base + g * w * cin;
+                prefetch_l2(&xf[row..row + span]);
             }
-            (kern.conv_gemm)(kg, kern.gemm).run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
+            gemm_row.run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
         }
         for (i, row) in out.chunks_exact_mut(cout).enumerate() {
             for (v, b) in row.iter_mut().zip(&c.lin.bias) {

@@ -71,7 +71,7 @@ pub struct Config {
     /// Step at which warm-up and decay start (a warm restart when resuming past the first
     /// schedule's floor).
     pub restart: u64,
-    /// Strength of the synthetic target warp (1 = the default range; see `synth::Warp`).
+    /// Strength of the synthetic target warp (1 = the default range; see `synth::make_pair`).
     pub warp: f64,
 }
 

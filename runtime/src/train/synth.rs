@@ -204,9 +204,9 @@ fn render(spec: &Spec, img: &RgbImage, to_photo: &Homography, width: usize, heig
 
 /// A random pair with at most `queries` queries (at least a quarter of them valid).
 /// `warp` scales the target's random warp: rotation up to ±0.4·warp rad, relative scale
-/// log-uniform over warp × [ln 0.75, ln 1.35], corner jitter ±0.15·warp of the crop (capped at
-/// ±0.25). 1 is the range the matcher was first trained on; larger values reach the scale and
-/// viewpoint changes of the evaluation's harder pairs.
+/// log-uniform over warp × [ln 0.75, ln 1.35] (uniform over [0.75, 1.35] at warp = 1, the
+/// original draw), corner jitter ±0.15·warp of the crop (capped at ±0.25). 1 is the range the
+/// matcher was first trained on; larger values reach the evaluation's harder pairs.
 pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, warp: f64, seed: u64) -> Pair {
     let mut rng = SplitMix::new(seed);
     loop {
