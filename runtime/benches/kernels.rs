@@ -37,6 +37,18 @@ const ATTENTION: [(&str, &str, usize, usize, usize, usize); 4] = [
     ("sam-tiny input CA 288q x 10800k", "sam-tiny", 288, 10800, 128, 4),
 ];
 
+/// The machine's fp32 FMA peak on the bench's threads, measured in the same run as the
+/// kernels so that their shares of it (GFLOP/s ÷ this group's) compare like with like.
+fn peak(c: &mut Criterion) {
+    let (isa, threads) = (Isa::detect(), Threads::new(0).unwrap().count());
+    let iters = 1 << 23;
+    let mut g = c.benchmark_group("peak");
+    g.sample_size(20);
+    g.throughput(Throughput::Elements(sam_runtime::kernels::peak::fma_chains(isa, threads, 1) as u64 * iters));
+    g.bench_function(format!("fma chains {isa:?} x{threads}"), |b| b.iter(|| sam_runtime::kernels::peak::fma_chains(isa, threads, iters)));
+    g.finish();
+}
+
 fn linear(c: &mut Criterion) {
     let isa = Isa::detect();
     let th = Threads::new(0).unwrap();
@@ -191,5 +203,5 @@ fn match_grid(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, linear, attention, correlation, conv, match_grid);
+criterion_group!(benches, peak, linear, attention, correlation, conv, match_grid);
 criterion_main!(benches);

@@ -296,8 +296,8 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
             let inv = 1.0 / l[r];
             // SAFETY: task (h, g) owns head h's columns of rows g0..g0+grows.
             let dst = unsafe { optr.slice((g0 + r) * d, d) };
-            for (j, v) in ob.iter_mut().enumerate() {
-                *v = o[r * dh + j] * inv;
+            for (v, &x) in ob.iter_mut().zip(&o[r * dh..(r + 1) * dh]) {
+                *v = x * inv;
             }
             O::store(kern, &ob[..half], &mut dst[h * half..(h + 1) * half]);
             O::store(kern, &ob[half..], &mut dst[d / 2 + h * half..d / 2 + (h + 1) * half]);

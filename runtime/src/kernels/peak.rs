@@ -24,15 +24,22 @@ pub fn fma_peak_gflops(isa: Isa, threads: usize, millis: u64) -> f64 {
     let mut best = 0f64;
     for _ in 0..3 {
         let t = Instant::now();
-        std::thread::scope(|s| {
-            for _ in 0..threads {
-                s.spawn(|| std::hint::black_box(chains(isa, iters)));
-            }
-        });
-        let flops = threads as f64 * iters as f64 * flops_per_iter(isa);
+        let flops = fma_chains(isa, threads, iters);
         best = best.max(flops / t.elapsed().as_secs_f64() * 1e-9);
     }
     best
+}
+
+/// Run `iters` rounds of the independent FMA chains on each of `threads` threads; returns
+/// the floating-point operations done (for benchmarks that time the run themselves).
+pub fn fma_chains(isa: Isa, threads: usize, iters: u64) -> f64 {
+    let threads = threads.max(1);
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| std::hint::black_box(chains(isa, iters)));
+        }
+    });
+    threads as f64 * iters as f64 * flops_per_iter(isa)
 }
 
 fn flops_per_iter(isa: Isa) -> f64 {
