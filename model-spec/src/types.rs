@@ -179,6 +179,18 @@ pub struct Head {
     pub scale: f64,
 }
 
+/// Upsampling of a feature map by an integer factor.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Upsample {
+    /// Each coarse pixel repeated over its block (the FPN paper's choice).
+    #[default]
+    Nearest,
+    /// Bilinear with half-pixel centres (PyTorch's `align_corners = False`): smooth, so
+    /// that the refinement's window scores do not tie across a coarse pixel's block.
+    Bilinear,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Refinement {
@@ -190,6 +202,9 @@ pub struct Refinement {
     pub fpn_channels: usize,
     /// Scale of the window correlation (for the loss).
     pub scale: f64,
+    /// How the FPN's top-down pass upsamples its coarser levels (absent: nearest).
+    #[serde(default)]
+    pub fpn_upsample: Upsample,
     /// The refinement CNN's stages; absent means the same stages as the backbone (the
     /// paper: "the previous CNN backbone is used for refinement"), with its own weights.
     #[serde(default)]

@@ -108,7 +108,7 @@ fn ablation_variants_match_the_reference() {
 #[test]
 fn an_own_refinement_cnn_without_a_full_resolution_stage_matches_the_reference() {
     // The FPN's finest sum at 1/2 (upsampled into the zeroed output), two stages summed at
-    // 1/4, one at 1/8: every path of the coarse-to-fine merge.
+    // 1/4, one at 1/8: every path of the coarse-to-fine merge, with either upsampling.
     let toml = include_str!("../../model-spec/specs/sam-tiny.toml").to_string()
         + "\n[refinement.cnn]\nlast_relu = false\n\n[[refinement.cnn.stages]]\nkind = \"conv\"\nchannels = 8\nkernel = 3\nstride = 2\n\n\
            [[refinement.cnn.stages]]\nkind = \"residual\"\nchannels = 16\nblocks = 1\nstride = 2\n\n\
@@ -117,8 +117,11 @@ fn an_own_refinement_cnn_without_a_full_resolution_stage_matches_the_reference()
     let mut spec = Spec::from_toml_str(&toml).unwrap();
     assert_eq!(spec.refinement_cnn().stages.len(), 4);
     spec.input.longer_side = 128;
-    spec.validate().unwrap();
-    check_against_reference(&spec, 5, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+    for mode in [sam_spec::Upsample::Nearest, sam_spec::Upsample::Bilinear] {
+        spec.refinement.fpn_upsample = mode;
+        spec.validate().unwrap();
+        check_against_reference(&spec, 5, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+    }
 }
 
 #[test]

@@ -150,3 +150,50 @@ fn check_conv(cin: usize, cout: usize, k: usize, stride: usize, h: usize, w: usi
     Ok(())
 }
 
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    /// The FPN's upsample + add, nearest and bilinear, f32 and half storage, against
+    /// candle's `upsample_nearest2d` / `upsample_bilinear2d` (align_corners = false); and
+    /// the reference graph's differentiable bilinear form against candle's op.
+    #[test]
+    fn upsample_add_matches_candle(hs in 1usize..12, ws in 1usize..80, c in 1usize..40, log_s in 1u32..3, seed in any::<u64>()) {
+        use sam_runtime::kernels::f16;
+        use sam_runtime::spec::Upsample;
+        let s = 1usize << log_s;
+        let (h, w) = (hs * s, ws * s);
+        let mut rng = SplitMix::new(seed);
+        let (src, dst) = (rand(hs * ws * c, &mut rng, 1.0), rand(h * w * c, &mut rng, 1.0));
+        let nchw = |x: &[f32], hh: usize, ww: usize| Tensor::from_slice(x, (1, hh, ww, c), &Device::Cpu).unwrap().permute((0, 3, 1, 2)).unwrap();
+        let nhwc = |t: &Tensor| t.permute((0, 2, 3, 1)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let x = nchw(&src, hs, ws);
+        for mode in [Upsample::Nearest, Upsample::Bilinear] {
+            let up = match mode {
+                Upsample::Nearest => x.upsample_nearest2d(h, w).unwrap(),
+                Upsample::Bilinear => x.upsample_bilinear2d(h, w, false).unwrap(),
+            };
+            if mode == Upsample::Bilinear {
+                let mine = nhwc(&sam_runtime::reference::upsample(&x, h, w, mode).unwrap());
+                let e = max_diff(&mine, &nhwc(&up));
+                prop_assert!(e <= common::tolerances::UPSAMPLE_ABS, "reference bilinear {hs}x{ws}x{c} s {s}: {e}");
+            }
+            let want: Vec<f32> = nhwc(&up).iter().zip(&dst).map(|(u, d)| u + d).collect();
+            for isa in Isa::available() {
+                let kern = isa.kernels().unwrap();
+                let th = Threads::new(2).unwrap();
+                let stage = PerThread::new(2, || vec![0.0; ops::up_stage(c)]);
+                let mut out = dst.clone();
+                ops::add_upsampled(&kern, &th, &mut out, h, w, c, &src, s, mode, &stage);
+                let e = max_diff(&out, &want);
+                prop_assert!(e <= common::tolerances::UPSAMPLE_ABS, "{isa:?} {mode:?} {hs}x{ws}x{c} s {s}: {e}");
+                // Half storage: the same sums of the rounded operands, rounded once.
+                let (sh, mut oh): (Vec<f16>, Vec<f16>) = (src.iter().map(|&v| f16::from_f32(v)).collect(), dst.iter().map(|&v| f16::from_f32(v)).collect());
+                ops::add_upsampled(&kern, &th, &mut oh, h, w, c, &sh, s, mode, &stage);
+                let oh: Vec<f32> = oh.iter().map(|v| v.to_f32()).collect();
+                let e = max_diff(&oh, &want) / want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                prop_assert!(e <= common::tolerances::F16_UPSAMPLE_REL, "f16 {isa:?} {mode:?} {hs}x{ws}x{c} s {s}: {e}");
+            }
+        }
+    }
+}

@@ -58,6 +58,9 @@ fn broken_specs_name_the_field() {
     assert!(msg.contains("self_layers"), "{msg}");
     let msg = rejected_field(&edit("latents = 128", "latents = \"many\""));
     assert!(msg.contains("latents") || msg.contains("line"), "{msg}");
+    // An unknown upsampling mode names the line and the modes there are.
+    let msg = rejected_field(&edit("window = 11", "window = 11\nfpn_upsample = \"cubic\""));
+    assert!(msg.contains("cubic") && msg.contains("bilinear") && msg.contains("line 82"), "{msg}");
 }
 
 #[test]

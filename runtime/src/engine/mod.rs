@@ -289,7 +289,7 @@ impl<E: Elem> Engine<E> {
         let lin = self.model.widest_linear();
         // Linear staging and the output cross-attention's fused tail; or FPN adds;
         // or the refinement's two descriptors.
-        let stage = (ROWS * lin + 2 * ROWS * d).max(2 * ops::UP_PIX * self.spec.refinement.fpn_channels.max(widest));
+        let stage = (ROWS * lin + 2 * ROWS * d).max(ops::up_stage(self.spec.refinement.fpn_channels.max(widest)));
         Workspace {
             img: vec![],
             cnn: Default::default(),
@@ -417,7 +417,7 @@ impl<E: Elem> Engine<E> {
     /// patch by patch costly); otherwise the image is stored as `E` first.
     #[allow(clippy::type_complexity)]
     fn run_cnn(&self, cnn: &Cnn<E>, h: usize, w: usize, cin: usize, ws: &mut Workspace<E>, mut fpn: Option<(&Vec<pack::Linear<E>>, &mut Vec<E>)>) {
-        let (k, th) = (&self.kern, &self.th);
+        let (k, th, up) = (&self.kern, &self.th, self.spec.refinement.fpn_upsample);
         // The largest activation: any stage's input or output, at the input's resolution.
         let mut max_px_c = 0;
         let (mut c, mut s) = (cin, 1);
@@ -493,7 +493,7 @@ impl<E: Elem> Engine<E> {
                 } else {
                     ensure(lat, n);
                     ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n, stage);
-                    ops::add_upsampled(k, th, dst, ch, cw, l.n, lat, 1, stage);
+                    ops::add_upsampled(k, th, dst, ch, cw, l.n, lat, 1, up, stage);
                 }
             }
         }
@@ -502,14 +502,14 @@ impl<E: Elem> Engine<E> {
             for j in (1..nl).rev() {
                 let (sf, sc) = (strides[j - 1], strides[j]);
                 let (fine, coarse) = lvl.split_at_mut(j);
-                ops::add_upsampled(k, th, &mut fine[j - 1][..(h / sf) * (w / sf) * fc], h / sf, w / sf, fc, &coarse[0], sc / sf, stage);
+                ops::add_upsampled(k, th, &mut fine[j - 1][..(h / sf) * (w / sf) * fc], h / sf, w / sf, fc, &coarse[0], sc / sf, up, stage);
             }
             if nl > 0 {
                 // No full-resolution stage wrote the output: it is the finest sum upsampled.
                 if cnn.taps[0].1 > 1 {
                     out[..h * w * fc].fill(E::default());
                 }
-                ops::add_upsampled(k, th, &mut out[..h * w * fc], h, w, fc, &lvl[0], strides[0], stage);
+                ops::add_upsampled(k, th, &mut out[..h * w * fc], h, w, fc, &lvl[0], strides[0], up, stage);
             }
         }
     }

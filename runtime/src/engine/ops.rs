@@ -7,6 +7,7 @@
 use super::pack::{Conv, Linear, NormW, SLinear};
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::elem::{read, view_as, Elem};
+use sam_spec::Upsample;
 use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Gemm, Kernels, Panels};
 
 /// Per-thread f32 staging for the ops that read or write half buffers.
@@ -503,13 +504,33 @@ pub fn correlate_argmax<P: Elem>(
     });
 }
 
-/// Pixels per chunk of [`add_upsampled`]'s half path.
+/// Pixels per chunk of [`add_upsampled`]'s half and bilinear paths.
 pub const UP_PIX: usize = 64;
 
-/// `dst[H·W × c] += nearest-upsampled src[(H/s)·(W/s) × c]`; `stage` holds
-/// `2 · UP_PIX · c` floats a thread (half buffers are widened a chunk of pixels at a time).
+/// Staging floats a thread needs for [`add_upsampled`] of `c` channels: a chunk of output
+/// pixels and two source row pieces.
+pub fn up_stage(c: usize) -> usize {
+    (2 * UP_PIX + 4) * c
+}
+
+/// Bilinear taps of output coordinate `o` upsampled `s` times, half-pixel centres
+/// (PyTorch's `align_corners = False`, clamped at the near edge): the two source indices
+/// and the second one's weight.
+#[inline]
+pub fn bilinear_taps(o: usize, s: usize, n: usize) -> (usize, usize, f32) {
+    let src = ((o as f64 + 0.5) / s as f64 - 0.5).max(0.0);
+    let i0 = (src.floor() as usize).min(n - 1);
+    (i0, (i0 + 1).min(n - 1), (src - i0 as f64) as f32)
+}
+
+/// `dst[H·W × c] += src[(H/s)·(W/s) × c]` upsampled `s` times (nearest or bilinear);
+/// `stage` holds [`up_stage`]`(c)` floats a thread (half buffers are widened a chunk of
+/// pixels at a time).
 #[allow(clippy::too_many_arguments)]
-pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, stage: &Stage) {
+pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, mode: Upsample, stage: &Stage) {
+    if mode == Upsample::Bilinear && s > 1 {
+        return add_bilinear(kern, th, dst, h, w, c, src, s, stage);
+    }
     let dp = SyncPtr::new(dst);
     let ws = w / s;
     th.run(h, &|y, slot| {
@@ -540,6 +561,43 @@ pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: us
                     E::store(kern, a, &mut row[x0 * c..x1 * c]);
                 }
             }
+        }
+    });
+}
+
+/// [`add_upsampled`]'s bilinear path: per output pixel, the horizontal blend of each of
+/// its two source rows, then the vertical blend of the two (the reference's order).
+#[allow(clippy::too_many_arguments)]
+fn add_bilinear<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, stage: &Stage) {
+    let dp = SyncPtr::new(dst);
+    let (hs, ws) = (h / s, w / s);
+    th.run(h, &|y, slot| {
+        let (y0, y1, wy) = bilinear_taps(y, s, hs);
+        // SAFETY: task y owns row y, and its slot's staging.
+        let row = unsafe { dp.slice(y * w * c, w * c) };
+        let buf = unsafe { stage.get(slot) };
+        let (a, rest) = buf.split_at_mut(UP_PIX * c);
+        let (b0, b1) = rest.split_at_mut((UP_PIX / 2 + 2) * c);
+        for x0 in (0..w).step_by(UP_PIX) {
+            let x1 = (x0 + UP_PIX).min(w);
+            // The source columns the chunk's taps reach (s ≥ 2: at most UP_PIX/2 + 2).
+            let (s0, s1) = (bilinear_taps(x0, s, ws).0, bilinear_taps(x1 - 1, s, ws).1 + 1);
+            let a = &mut a[..(x1 - x0) * c];
+            E::load(kern, &row[x0 * c..x1 * c], a);
+            let r0 = read(kern, &src[(y0 * ws + s0) * c..(y0 * ws + s1) * c], b0);
+            let r1 = read(kern, &src[(y1 * ws + s0) * c..(y1 * ws + s1) * c], b1);
+            for x in x0..x1 {
+                let (i0, i1, wx) = bilinear_taps(x, s, ws);
+                let (i0, i1) = ((i0 - s0) * c, (i1 - s0) * c);
+                let o = &mut a[(x - x0) * c..(x - x0 + 1) * c];
+                let (p, q, u, v) = (&r0[i0..i0 + c], &r0[i1..i1 + c], &r1[i0..i0 + c], &r1[i1..i1 + c]);
+                for j in 0..c {
+                    let top = p[j] * (1.0 - wx) + q[j] * wx;
+                    let bot = u[j] * (1.0 - wx) + v[j] * wx;
+                    o[j] += top * (1.0 - wy) + bot * wy;
+                }
+            }
+            E::store(kern, a, &mut row[x0 * c..x1 * c]);
         }
     });
 }

@@ -4,7 +4,7 @@ use std::cell::RefCell;
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use sam_spec::{Cnn as CnnSpec, Stage};
+use sam_spec::{Cnn as CnnSpec, Stage, Upsample};
 
 const BN_EPS: f64 = 1e-5;
 
@@ -201,15 +201,50 @@ impl Cnn {
 }
 
 /// FPN over every tap: 1×1 lateral convs (with bias), a top-down pass that upsamples
-/// (nearest, ×2 per halving) and adds, then nearest upsampling to full resolution if the
-/// finest tap is coarser than the image.
+/// (nearest or bilinear, ×2 per halving) and adds, then upsampling to full resolution if
+/// the finest tap is coarser than the image.
 #[derive(Debug, Clone)]
 pub struct Fpn {
     laterals: Vec<candle_nn::Conv2d>,
+    upsample: Upsample,
+}
+
+/// `x [n, c, h', w']` upsampled to `[n, c, h, w]`.
+pub fn upsample(x: &Tensor, h: usize, w: usize, mode: Upsample) -> Result<Tensor> {
+    match mode {
+        Upsample::Nearest => x.upsample_nearest2d(h, w),
+        // Two gathers and a blend per axis, width first: differentiable, which candle's
+        // upsample_bilinear2d is not (its backward bails), and the same taps.
+        Upsample::Bilinear => {
+            let (_, _, hs, ws) = x.dims4()?;
+            let x = blend_axis(x, 3, ws, w)?;
+            blend_axis(&x, 2, hs, h)
+        }
+    }
+}
+
+/// Bilinear resampling of axis `dim` from `n_in` to `n_out` (half-pixel centres).
+fn blend_axis(x: &Tensor, dim: usize, n_in: usize, n_out: usize) -> Result<Tensor> {
+    let s = n_out / n_in;
+    let (mut i0, mut i1, mut w1) = (Vec::with_capacity(n_out), Vec::with_capacity(n_out), Vec::with_capacity(n_out));
+    for o in 0..n_out {
+        let (a, b, l) = crate::engine::ops::bilinear_taps(o, s, n_in);
+        i0.push(a as u32);
+        i1.push(b as u32);
+        w1.push(l);
+    }
+    let (x, dev) = (&x.contiguous()?, x.device());
+    let mut shape = [1usize; 4];
+    shape[dim] = n_out;
+    let w0: Vec<f32> = w1.iter().map(|l| 1.0 - l).collect();
+    let (w0, w1) = (Tensor::from_vec(w0, &shape, dev)?, Tensor::from_vec(w1, &shape, dev)?);
+    let a = x.index_select(&Tensor::from_vec(i0, n_out, dev)?, dim)?.broadcast_mul(&w0)?;
+    let b = x.index_select(&Tensor::from_vec(i1, n_out, dev)?, dim)?.broadcast_mul(&w1)?;
+    a + b
 }
 
 impl Fpn {
-    pub fn new(vb: VarBuilder, spec: &CnnSpec, channels: usize) -> Result<Self> {
+    pub fn new(vb: VarBuilder, spec: &CnnSpec, channels: usize, upsample: Upsample) -> Result<Self> {
         let vb = vb.pp("lateral");
         let laterals = spec
             .stages
@@ -222,7 +257,7 @@ impl Fpn {
                 Ok(candle_nn::Conv2d::new(w, Some(b), Default::default()))
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { laterals })
+        Ok(Self { laterals, upsample })
     }
 
     /// `taps` from [`Cnn::forward_taps`]; returns `[1, channels, height, width]`.
@@ -234,14 +269,14 @@ impl Fpn {
                 None => l,
                 Some(p) => {
                     let (_, _, h, w) = l.dims4()?;
-                    let p = if p.dims4()?.2 != h { p.upsample_nearest2d(h, w)? } else { p };
+                    let p = if p.dims4()?.2 != h { upsample(&p, h, w, self.upsample)? } else { p };
                     (p + l)?
                 }
             });
         }
         let p = p.expect("validated spec has stages");
         if p.dims4()?.2 != height {
-            p.upsample_nearest2d(height, width)
+            upsample(&p, height, width, self.upsample)
         } else {
             Ok(p)
         }

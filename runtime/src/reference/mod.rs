@@ -8,7 +8,7 @@ mod model;
 mod structured;
 
 pub use attention::AttentionBlock;
-pub use cnn::{BasicBlock, BnUpdates, Cnn, ConvBn, Fpn, Mode};
+pub use cnn::{upsample, BasicBlock, BnUpdates, Cnn, ConvBn, Fpn, Mode};
 pub use model::{
     cell_centre, Coefficients, Encoded, LatentStack, Outputs, PositionalEncoding, Refiner, Sam, StackOutput,
 };

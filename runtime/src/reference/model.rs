@@ -220,7 +220,7 @@ impl Refiner {
         let r = &spec.refinement;
         Ok(Self {
             cnn: Cnn::new(vb.pp("cnn"), cnn_spec, spec.input.color.channels())?,
-            fpn: Fpn::new(vb.pp("fpn"), cnn_spec, r.fpn_channels)?,
+            fpn: Fpn::new(vb.pp("fpn"), cnn_spec, r.fpn_channels, r.fpn_upsample)?,
             window: r.window,
             scale: r.scale,
         })

@@ -40,3 +40,12 @@ pub const F16_MAP_REL: f32 = 1e-2;
 /// closer than this, relative to the best (window scores are unnormalised dot products).
 /// Worst observed at a difference: 2.5e-4.
 pub const F16_WINDOW_REL: f32 = 2e-3;
+
+/// FPN upsample + add (nearest, bilinear) and the reference's bilinear form vs candle's
+/// ops, absolute (operands of unit scale); nearest is exact. Worst observed (300 cases):
+/// 9.5e-7 (engine bilinear), 4.8e-7 (reference bilinear).
+pub const UPSAMPLE_ABS: f32 = 1e-5;
+
+/// The same with half storage, relative to max(1, max |y|): the operands' and the result's
+/// rounding to half (2^-11 each). Worst observed (300 cases): 8.1e-4.
+pub const F16_UPSAMPLE_REL: f32 = 2e-3;
