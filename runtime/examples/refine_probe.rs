@@ -1,7 +1,7 @@
 //! The refinement on its own: each stride-8 grid query's window placed at its true coarse
 //! cell (the ground truth's), so that only the window argmax is measured; the default
-//! model, its FPN upsampling switched to bilinear with `--bilinear`; `SEQ:self` matches a
-//! pair's first image with itself.
+//! model, its FPN upsampling overridden with `--nearest` or `--bilinear`; `SEQ:self`
+//! matches a pair's first image with itself.
 //! `cargo run --release -p sam-runtime --example refine_probe -- ../shared/data/homography graf:self graf boat`
 use candle_core::{Device, Tensor};
 use sam_runtime::pipeline::{default_model, load_image, prepare, Prepared};
@@ -9,14 +9,16 @@ use sam_runtime::reference::{self, Mode, Sam};
 use sam_runtime::weights::Weights;
 
 fn main() {
+    use sam_runtime::spec::Upsample;
     let mut args: Vec<String> = std::env::args().collect();
-    let bilinear = args.iter().any(|a| a == "--bilinear");
-    args.retain(|a| a != "--bilinear");
-    let root = std::path::PathBuf::from(&args[1]);
     let (mut spec, bytes) = default_model().expect("default model");
-    if bilinear {
-        spec.refinement.fpn_upsample = sam_runtime::spec::Upsample::Bilinear;
+    for (flag, mode) in [("--nearest", Upsample::Nearest), ("--bilinear", Upsample::Bilinear)] {
+        if args.iter().any(|a| a == flag) {
+            spec.refinement.fpn_upsample = mode;
+        }
     }
+    args.retain(|a| !a.starts_with("--"));
+    let root = std::path::PathBuf::from(&args[1]);
     let w = Weights::from_bytes(&spec, bytes).unwrap();
     let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), &spec).unwrap();
     let r = sam.refiner().unwrap();
