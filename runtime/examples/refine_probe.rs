@@ -6,6 +6,7 @@
 use candle_core::{Device, Tensor};
 use sam_runtime::pipeline::{default_model, load_image, prepare, Prepared};
 use sam_runtime::reference::{self, Mode, Sam};
+use sam_runtime::spec::TOKEN_STRIDE;
 use sam_runtime::weights::Weights;
 
 fn main() {
@@ -44,7 +45,7 @@ fn main() {
                 }
                 q.push([x, y]);
                 gt.push([u, v]);
-                coarse.push([(u / 4.0).floor() as f32 * 4.0 + 1.5, (v / 4.0).floor() as f32 * 4.0 + 1.5]);
+                coarse.push(reference::cell_centre(v as usize / TOKEN_STRIDE, u as usize / TOKEN_STRIDE));
             }
         }
         let mut hits = [0usize; 4];

@@ -150,7 +150,6 @@ fn check_conv(cin: usize, cout: usize, k: usize, stride: usize, h: usize, w: usi
     Ok(())
 }
 
-
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
 

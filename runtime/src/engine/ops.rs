@@ -7,8 +7,8 @@
 use super::pack::{Conv, Linear, NormW, SLinear};
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::elem::{read, view_as, Elem};
-use sam_spec::Upsample;
 use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Gemm, Kernels, Panels};
+use sam_spec::Upsample;
 
 /// Per-thread f32 staging for the ops that read or write half buffers.
 pub type Stage = PerThread<Vec<f32>>;
