@@ -5,12 +5,40 @@
 //!
 //! `V = Bᵀ d B` (input 6×6), `U = G g Gᵀ` (weights, once at load), `Y = Aᵀ (U ⊙ V) A`.
 //! `U` is 36 `Cin × Cout` matrices (2.4 MB at 128 → 128, past one core's L2): each task
-//! streams it once for `TILES` tiles, 16 FLOPs per byte.
+//! streams it once per task of up to `TILES` tiles, 16 FLOPs per byte ([`tiles_per_task`]).
 
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::{pack_b, packed_len, Elem, Kernels, Panels};
 pub use crate::kernels::winograd::{P, T, TILES};
 
+
+/// Tiles per task: the most that are a whole number of the microkernel's `mr`-row tiles
+/// (a partial row tile costs a full one) and whose transformed inputs and products
+/// (`36 × tiles × (cin + cout)` floats) fit one core's L2, at most [`TILES`] (the scratch's
+/// planes), at least one row tile. On the AMD EPYC (Zen 2, 512 KiB L2, `mr` 6) 12 tiles at
+/// 128 → 128 ran 80-90 ms against 89-108 ms for 32 (criterion, two alternating rounds).
+pub fn tiles_per_task(mr: usize, cin: usize, cout: usize, l2: usize) -> usize {
+    let fit = l2 / (P * (cin + cout) * std::mem::size_of::<f32>());
+    (fit.min(TILES) / mr * mr).max(mr.min(TILES))
+}
+
+/// One core's L2 in bytes (Linux sysfs; 512 KiB, the smallest of this project's machines,
+/// where it cannot be read). Read once.
+pub fn l2_bytes() -> usize {
+    static L2: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *L2.get_or_init(|| {
+        let read = |f: String| std::fs::read_to_string(format!("/sys/devices/system/cpu/cpu0/cache/{f}")).ok();
+        let size = |s: String| {
+            let s = s.trim();
+            let (n, unit) = match s.strip_suffix('K') {
+                Some(n) => (n, 1 << 10),
+                None => s.strip_suffix('M').map_or((s, 1), |n| (n, 1 << 20)),
+            };
+            n.parse::<usize>().ok().map(|n| n * unit)
+        };
+        (0..8).find_map(|i| (read(format!("index{i}/level"))?.trim() == "2").then(|| read(format!("index{i}/size")).and_then(size))?).unwrap_or(512 << 10)
+    })
+}
 
 #[derive(Debug, Clone)]
 pub struct Winograd<W = f32> {
@@ -92,8 +120,9 @@ impl<W: Elem> Winograd<W> {
         let yp = SyncPtr::new(y);
         let zeros = &self.zeros;
         let gemm = (kern.conv_gemm)(cin, kern.gemm);
-        th.run(tiles.div_ceil(TILES), &|task, slot| {
-            let (t0, t1) = (task * TILES, ((task + 1) * TILES).min(tiles));
+        let per = tiles_per_task(kern.gemm.mr, cin, cout, l2_bytes());
+        th.run(tiles.div_ceil(per), &|task, slot| {
+            let (t0, t1) = (task * per, ((task + 1) * per).min(tiles));
             let p = t1 - t0;
             // SAFETY: one task per slot at a time.
             let buf = unsafe { scratch.get(slot) };
@@ -108,5 +137,23 @@ impl<W: Elem> Winograd<W> {
             // SAFETY: tiles t0..t1 (their output pixels) belong to this task only.
             unsafe { (Y::wino_output(kern))(kern, m, cout, h, w, tw, t0, t1, bias, residual, relu, yp, obuf) };
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tiles_per_task;
+
+    #[test]
+    fn tiles_per_task_fit_l2_in_whole_row_tiles() {
+        // 512 KiB / (36 · 256 · 4 B) = 14.2 tiles at 128 → 128: two 6-row tiles.
+        assert_eq!(tiles_per_task(6, 128, 128, 512 << 10), 12);
+        // 512 KiB / (36 · 192 · 4 B) = 18.96.
+        assert_eq!(tiles_per_task(6, 64, 128, 512 << 10), 18);
+        // 56 fit; capped at the scratch's 32, then whole 6- or 12-row tiles.
+        assert_eq!(tiles_per_task(6, 32, 32, 512 << 10), 30);
+        assert_eq!(tiles_per_task(12, 128, 128, 2 << 20), 24);
+        // A cache too small for one row tile still runs one.
+        assert_eq!(tiles_per_task(6, 128, 128, 64 << 10), 6);
     }
 }

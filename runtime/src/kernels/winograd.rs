@@ -8,7 +8,8 @@ use super::elem::Elem;
 use super::Kernels;
 use crate::engine::threads::SyncPtr;
 
-/// Tiles per task (rows of each of the 36 GEMMs).
+/// The most tiles per task (rows of each of the 36 GEMMs; the scratch planes' height):
+/// `engine::winograd::tiles_per_task` picks how many a task takes.
 pub const TILES: usize = 32;
 /// Output tile side; an input tile is `T + 2` on a side.
 pub const T: usize = 4;
