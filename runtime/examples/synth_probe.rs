@@ -1,0 +1,55 @@
+//! The default model on the training distribution: synthetic pairs drawn exactly as `sam
+//! train` draws them (photographs, random homography, photometric changes), matched by
+//! the engine; MA of the coarse and refined matches at the evaluation's thresholds (network
+//! pixels; the pairs are at the training crop size, which sam-tiny does not resize). Next to
+//! `sam eval homography`, it says whether the model misses real pairs for want of fit or
+//! for the gap between synthetic and real pairs. Training photographs only.
+//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH]`
+use image::{DynamicImage, GrayImage, RgbImage};
+use sam_runtime::pipeline::{MatchOptions, Matcher};
+use sam_runtime::train::synth::{make_pair, Pair, Photos};
+
+const ETA: [f32; 6] = [1.0, 2.0, 3.0, 5.0, 10.0, 20.0];
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH]"))).unwrap();
+    let pairs: u64 = args.get(2).map_or(20, |s| s.parse().unwrap());
+    let warp: f64 = args.get(3).map_or(1.0, |s| s.parse().unwrap());
+    let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
+    let mut m = Matcher::<f32>::embedded(MatchOptions::default()).unwrap();
+    let spec = m.spec().clone();
+    // Seeds far from training's step seeds, so these exact pairs were not trained on.
+    let (mut hits_c, mut hits_r, mut n) = ([0usize; 6], [0usize; 6], 0usize);
+    for i in 0..pairs {
+        let p = make_pair(&spec, &photos, w, h, 256, warp, 0x5EED_0000_0000 + i);
+        let (s, t) = (image_of(&spec, &p, &p.source), image_of(&spec, &p, &p.target));
+        let q: Vec<[f32; 2]> = p.queries.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
+        let out = m.match_points(&s, &t, &q).unwrap();
+        for (mt, gt) in out.matches.iter().zip(&p.truth) {
+            let err = |a: [f32; 2]| ((a[0] - gt[0]).powi(2) + (a[1] - gt[1]).powi(2)).sqrt();
+            for (k, &eta) in ETA.iter().enumerate() {
+                hits_c[k] += (err(mt.coarse) <= eta) as usize;
+                hits_r[k] += (err(mt.target) <= eta) as usize;
+            }
+        }
+        n += p.truth.len();
+    }
+    println!("{pairs} synthetic pairs {w}x{h}, warp {warp}, {n} queries");
+    println!("eta (px)   {}", ETA.map(|e| format!("{e:>6}")).join(""));
+    for (name, hits) in [("coarse", hits_c), ("refined", hits_r)] {
+        println!("{name:<10} {}", hits.map(|c| format!("{:>6.3}", c as f64 / n as f64)).join(""));
+    }
+}
+
+/// The pair's normalised planes back to 8-bit pixels (`v · std + mean`, over the scale).
+fn image_of(spec: &sam_runtime::spec::Spec, p: &Pair, planes: &[f32]) -> DynamicImage {
+    let inp = &spec.input;
+    let px = |c: usize, i: usize| ((planes[c * p.width * p.height + i] as f64 * inp.std[c] + inp.mean[c]) / inp.scale).round().clamp(0.0, 255.0) as u8;
+    let n = p.width * p.height;
+    if p.channels == 1 {
+        DynamicImage::ImageLuma8(GrayImage::from_raw(p.width as u32, p.height as u32, (0..n).map(|i| px(0, i)).collect()).unwrap())
+    } else {
+        DynamicImage::ImageRgb8(RgbImage::from_raw(p.width as u32, p.height as u32, (0..n).flat_map(|i| [px(0, i), px(1, i), px(2, i)]).collect()).unwrap())
+    }
+}
