@@ -4,10 +4,11 @@
 //! criterion benches do that): `cargo run --release -p sam-runtime --example micro_tile`.
 use std::time::Instant;
 
+use sam_runtime::kernels::micro::MicroFn;
 use sam_runtime::kernels::Isa;
 
 /// Best GFLOP/s of `kernel` on an mr × nr tile at depth k, operands in L1.
-fn measure(mr: usize, nr: usize, kernel: unsafe fn(usize, *const f32, usize, *const f32, *mut f32, usize, usize, usize, bool)) -> f64 {
+fn measure(mr: usize, nr: usize, kernel: MicroFn) -> f64 {
     let k = 256;
     let a: Vec<f32> = (0..mr * k).map(|i| (i % 7) as f32 * 0.1).collect();
     let p: Vec<f32> = (0..k * nr).map(|i| (i % 5) as f32 * 0.1).collect();
@@ -33,7 +34,7 @@ fn main() {
     {
         use sam_runtime::kernels::micro::{avx2, avx512};
         let have = Isa::available();
-        let tiles: [(Isa, usize, usize, unsafe fn(usize, *const f32, usize, *const f32, *mut f32, usize, usize, usize, bool)); 2] =
+        let tiles: [(Isa, usize, usize, MicroFn); 2] =
             [(Isa::Avx512, avx512::MR, avx512::NR, avx512::kernel), (Isa::Avx2, avx2::MR, avx2::NR, avx2::kernel)];
         for (isa, mr, nr, kernel) in tiles {
             if !have.contains(&isa) {

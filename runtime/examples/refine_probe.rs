@@ -4,6 +4,7 @@
 //! matches a pair's first image with itself.
 //! `cargo run --release -p sam-runtime --example refine_probe -- ../shared/data/homography graf:self graf boat`
 use candle_core::{Device, Tensor};
+use sam_runtime::eval::{datasets::read_homography, geometry::apply};
 use sam_runtime::pipeline::{default_model, load_image, prepare, Prepared};
 use sam_runtime::reference::{self, Mode, Sam};
 use sam_runtime::spec::TOKEN_STRIDE;
@@ -30,16 +31,15 @@ fn main() {
         let find = |stem: &str| std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.file_stem().unwrap() == stem).unwrap();
         let (i1, i2) = (load_image(find("1")).unwrap(), load_image(find("2")).unwrap());
         let i2 = if self_pair { i1.clone() } else { i2 };
-        let h: Vec<f64> = if self_pair { vec![1., 0., 0., 0., 1., 0., 0., 0., 1.] } else { std::fs::read_to_string(dir.join("H_1_2")).unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect() };
+        let h = if self_pair { [1., 0., 0., 0., 1., 0., 0., 0., 1.] } else { read_homography(&dir.join("H_1_2")).unwrap() };
         let (s, t) = (prepare(&spec, &i1, "s").unwrap(), prepare(&spec, &i2, "t").unwrap());
         let fs = r.features(&tensor(&s), Mode::Eval).unwrap();
         let ft = r.features(&tensor(&t), Mode::Eval).unwrap();
         let (mut q, mut gt, mut coarse) = (vec![], vec![], vec![]);
         for y in (0..s.height).step_by(8) {
             for x in (0..s.width).step_by(8) {
-                let (ox, oy) = (x as f64 * s.scale_x, y as f64 * s.scale_y);
-                let z = h[6] * ox + h[7] * oy + h[8];
-                let (u, v) = ((h[0] * ox + h[1] * oy + h[2]) / z / t.scale_x, (h[3] * ox + h[4] * oy + h[5]) / z / t.scale_y);
+                let Some([u, v]) = apply(&h, [x as f64 * s.scale_x, y as f64 * s.scale_y]) else { continue };
+                let (u, v) = (u / t.scale_x, v / t.scale_y);
                 if !(u >= 0.0 && v >= 0.0 && u < t.width as f64 && v < t.height as f64) {
                     continue;
                 }

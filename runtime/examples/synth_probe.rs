@@ -6,10 +6,9 @@
 //! for the gap between synthetic and real pairs. Training photographs only.
 //! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH]`
 use image::{DynamicImage, GrayImage, RgbImage};
+use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
 use sam_runtime::train::synth::{make_pair, Pair, Photos};
-
-const ETA: [f32; 6] = [1.0, 2.0, 3.0, 5.0, 10.0, 20.0];
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -19,26 +18,24 @@ fn main() {
     let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
     let mut m = Matcher::<f32>::embedded(MatchOptions::default()).unwrap();
     let spec = m.spec().clone();
-    // Seeds far from training's step seeds, so these exact pairs were not trained on.
-    let (mut hits_c, mut hits_r, mut n) = ([0usize; 6], [0usize; 6], 0usize);
+    // Errors of every query of every pair, coarse and refined (all have ground truth).
+    let (mut coarse, mut refined) = (Vec::new(), Vec::new());
     for i in 0..pairs {
+        // Seeds far from training's step seeds, so these exact pairs were not trained on.
         let p = make_pair(&spec, &photos, w, h, 256, warp, 0x5EED_0000_0000 + i);
         let (s, t) = (image_of(&spec, &p, &p.source), image_of(&spec, &p, &p.target));
         let q: Vec<[f32; 2]> = p.queries.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
         let out = m.match_points(&s, &t, &q).unwrap();
         for (mt, gt) in out.matches.iter().zip(&p.truth) {
-            let err = |a: [f32; 2]| ((a[0] - gt[0]).powi(2) + (a[1] - gt[1]).powi(2)).sqrt();
-            for (k, &eta) in ETA.iter().enumerate() {
-                hits_c[k] += (err(mt.coarse) <= eta) as usize;
-                hits_r[k] += (err(mt.target) <= eta) as usize;
-            }
+            let err = |a: [f32; 2]| Some(((a[0] - gt[0]) as f64).hypot((a[1] - gt[1]) as f64));
+            coarse.push(err(mt.coarse));
+            refined.push(err(mt.target));
         }
-        n += p.truth.len();
     }
-    println!("{pairs} synthetic pairs {w}x{h}, warp {warp}, {n} queries");
-    println!("eta (px)   {}", ETA.map(|e| format!("{e:>6}")).join(""));
-    for (name, hits) in [("coarse", hits_c), ("refined", hits_r)] {
-        println!("{name:<10} {}", hits.map(|c| format!("{:>6.3}", c as f64 / n as f64)).join(""));
+    println!("{pairs} synthetic pairs {w}x{h}, warp {warp}, {} queries", coarse.len());
+    println!("eta (px)   {}", MA_ETAS.map(|e| format!("{e:>6}")).join(""));
+    for (name, errors) in [("coarse", &coarse), ("refined", &refined)] {
+        println!("{name:<10} {}", MA_ETAS.map(|e| format!("{:>6.3}", ma(errors, e).unwrap_or(0.0))).join(""));
     }
 }
 

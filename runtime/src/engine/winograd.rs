@@ -27,17 +27,19 @@ pub fn tiles_per_task(mr: usize, cin: usize, cout: usize, l2: usize) -> usize {
 pub fn l2_bytes() -> usize {
     static L2: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     *L2.get_or_init(|| {
-        let read = |f: String| std::fs::read_to_string(format!("/sys/devices/system/cpu/cpu0/cache/{f}")).ok();
-        let size = |s: String| {
-            let s = s.trim();
-            let (n, unit) = match s.strip_suffix('K') {
-                Some(n) => (n, 1 << 10),
-                None => s.strip_suffix('M').map_or((s, 1), |n| (n, 1 << 20)),
-            };
-            n.parse::<usize>().ok().map(|n| n * unit)
-        };
-        (0..8).find_map(|i| (read(format!("index{i}/level"))?.trim() == "2").then(|| read(format!("index{i}/size")).and_then(size))?).unwrap_or(512 << 10)
+        let read = |i: usize, f: &str| std::fs::read_to_string(format!("/sys/devices/system/cpu/cpu0/cache/index{i}/{f}")).ok();
+        (0..8).filter(|&i| read(i, "level").is_some_and(|l| l.trim() == "2")).find_map(|i| read(i, "size").and_then(|s| cache_size(s.trim()))).unwrap_or(512 << 10)
     })
+}
+
+/// sysfs's cache size (`512K`, `2M`, or bytes).
+fn cache_size(s: &str) -> Option<usize> {
+    let (n, unit) = match (s.strip_suffix('K'), s.strip_suffix('M')) {
+        (Some(n), _) => (n, 1 << 10),
+        (_, Some(n)) => (n, 1 << 20),
+        _ => (s, 1),
+    };
+    n.parse::<usize>().ok().map(|n| n * unit)
 }
 
 #[derive(Debug, Clone)]
@@ -142,7 +144,7 @@ impl<W: Elem> Winograd<W> {
 
 #[cfg(test)]
 mod tests {
-    use super::tiles_per_task;
+    use super::{cache_size, l2_bytes, tiles_per_task};
 
     #[test]
     fn tiles_per_task_fit_l2_in_whole_row_tiles() {
@@ -155,5 +157,14 @@ mod tests {
         assert_eq!(tiles_per_task(12, 128, 128, 2 << 20), 24);
         // A cache too small for one row tile still runs one.
         assert_eq!(tiles_per_task(6, 128, 128, 64 << 10), 6);
+    }
+
+    #[test]
+    fn cache_sizes_parse_as_sysfs_writes_them() {
+        assert_eq!(cache_size("512K"), Some(512 << 10));
+        assert_eq!(cache_size("2M"), Some(2 << 20));
+        assert_eq!(cache_size("1024"), Some(1024));
+        assert_eq!(cache_size("big"), None);
+        assert!(l2_bytes() >= 1 << 10);
     }
 }
