@@ -181,19 +181,19 @@ proptest! {
     #[test]
     fn winograd_simd_transforms_are_bit_exact(cin in 1usize..70, h in 1usize..19, w in 1usize..23, t0 in 0usize..4, relu in any::<bool>(), seed in any::<u64>()) {
         use sam_runtime::engine::threads::SyncPtr;
-        use sam_runtime::kernels::winograd::{P, T, TILES};
+        use sam_runtime::kernels::winograd::{plane, P, T, TILES};
         let (th, tw) = (h.div_ceil(T), w.div_ceil(T));
         let tiles = th * tw;
         let t0 = t0.min(tiles - 1);
         let t1 = (t0 + TILES).min(tiles);
         let x = random(h * w * cin, seed);
-        let m = random(P * TILES * cin, seed + 1);
+        let m = random(P * plane(cin), seed + 1);
         let bias = random(cin, seed + 2);
         let res = random(h * w * cin, seed + 3);
         let zeros = vec![0.0; cin];
         let run = |k: &sam_runtime::kernels::Kernels| {
             let mut rows = vec![0.0; 2 * P * cin];
-            let mut v = vec![0.0; P * TILES * cin];
+            let mut v = vec![0.0; P * plane(cin)];
             (k.wino_input)(k, &x, h, w, cin, tw, t0, t1, &zeros, &mut rows, &mut v);
             let mut y = vec![0.0f32; h * w * cin];
             let mut buf = vec![0.0; (T * T + T) * cin];

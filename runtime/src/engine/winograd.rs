@@ -9,7 +9,7 @@
 
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::{pack_b, packed_len, Elem, Kernels, Panels};
-pub use crate::kernels::winograd::{P, T, TILES};
+pub use crate::kernels::winograd::{plane, P, T, TILES};
 
 
 /// Tiles per task: the most that are a whole number of the microkernel's `mr`-row tiles
@@ -98,7 +98,7 @@ impl<W: Elem> Winograd<W> {
     /// Scratch floats per task: transformed inputs and products, widened input rows, one
     /// output tile and a residual row.
     pub fn scratch(&self) -> usize {
-        P * TILES * (self.cin + self.cout) + 2 * P * self.cin + (T * T + T) * self.cout
+        P * (plane(self.cin) + plane(self.cout)) + 2 * P * self.cin + (T * T + T) * self.cout
     }
 
     /// `y = act(conv(x) + bias (+ residual))`, NHWC.
@@ -128,13 +128,13 @@ impl<W: Elem> Winograd<W> {
             let p = t1 - t0;
             // SAFETY: one task per slot at a time.
             let buf = unsafe { scratch.get(slot) };
-            let (v, rest) = buf.split_at_mut(P * TILES * cin);
-            let (m, rest) = rest.split_at_mut(P * TILES * cout);
+            let (v, rest) = buf.split_at_mut(P * plane(cin));
+            let (m, rest) = rest.split_at_mut(P * plane(cout));
             let (rows, obuf) = rest.split_at_mut(2 * P * cin);
             (X::wino_input(kern))(kern, x, h, w, cin, tw, t0, t1, zeros, rows, v);
             for xi in 0..P {
                 let panels = Panels::new(&self.packed[xi * self.plen..(xi + 1) * self.plen], cin, cout, self.nr);
-                gemm.run(p, &v[xi * TILES * cin..], cin, panels, &mut m[xi * TILES * cout..], cout, false);
+                gemm.run(p, &v[xi * plane(cin)..], cin, panels, &mut m[xi * plane(cout)..], cout, false);
             }
             // SAFETY: tiles t0..t1 (their output pixels) belong to this task only.
             unsafe { (Y::wino_output(kern))(kern, m, cout, h, w, tw, t0, t1, bias, residual, relu, yp, obuf) };

@@ -16,7 +16,16 @@ pub const T: usize = 4;
 /// Input tile positions, and planes (element-wise GEMMs) per tile.
 pub const P: usize = 36;
 
-/// Input transform of tiles `t0..t1` (tile grid `tw` wide) into `v[36][TILES][cin]`;
+/// Floats from one plane of `TILES × n` to the next: one cache line more than the plane.
+/// Unpadded, 128-channel planes lie 16 KiB apart, so the 36 loads or stores of one tile's
+/// transform all fall in one L1 set (and four of the L2's) and evict each other; padded,
+/// criterion's 128 → 128 layer2 conv took 56-70 ms against 77-84 (AMD EPYC Zen 2, four
+/// alternating rounds), its transforms alone 17 ms against 25.
+pub const fn plane(n: usize) -> usize {
+    TILES * n + 16
+}
+
+/// Input transform of tiles `t0..t1` (tile grid `tw` wide) into 36 planes of `v` ([`plane`]`(cin)` apart, `TILES × cin` each);
 /// half inputs are widened into `rows` (`72 × cin`: widened, then gathered) first.
 /// Positions outside the image (padding, and past a partial tile at the right or bottom)
 /// read zeros.
@@ -59,23 +68,23 @@ fn input_block<X: Elem, const REG: usize>(k: &Kernels, x: &[X], h: usize, w: usi
             };
         }
         // SAFETY: REG is set only by the instantiations of these ISAs; every `d[k]` holds
-        // `cin` floats and `v` 36 planes of `TILES × cin`.
+        // `cin` floats and `v` 36 planes of `plane(cin)`.
         unsafe {
             let dst = v.as_mut_ptr().add(i * cin);
             #[allow(unused_mut)]
             let mut c0 = 0;
             #[cfg(target_arch = "x86_64")]
             match REG {
-                16 => c0 = avx512::input_tile(&d, 0, cin, dst, TILES * cin),
-                8 => c0 = avx2::input_tile(&d, 0, cin, dst, TILES * cin),
+                16 => c0 = avx512::input_tile(&d, 0, cin, dst, plane(cin)),
+                8 => c0 = avx2::input_tile(&d, 0, cin, dst, plane(cin)),
                 _ => {}
             }
-            portable::input_tile(&d, c0, cin, dst, TILES * cin);
+            portable::input_tile(&d, c0, cin, dst, plane(cin));
         }
     }
 }
 
-/// Output transform of `m[36][TILES][cout]` for tiles `t0..t1`, plus bias, residual, ReLU;
+/// Output transform of the 36 planes of `m` ([`plane`]`(cout)` apart) for tiles `t0..t1`, plus bias, residual, ReLU;
 /// each 4×4 tile goes through `buf` (`20 × cout`) and is stored row by row, clipped to
 /// the `h × w` image.
 ///
@@ -88,17 +97,17 @@ unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: 
     for (i, t) in (t0..t1).enumerate() {
         let (ty, tx) = (t / tw, t % tw);
         // SAFETY: REG is set only by the instantiations of these ISAs; `m` holds 36 planes
-        // of `TILES × cout`, `tile` sixteen rows of `cout`.
+        // of `plane(cout)`, `tile` sixteen rows of `cout`.
         let src = m.as_ptr().add(i * cout);
         #[allow(unused_mut)]
         let mut c0 = 0;
         #[cfg(target_arch = "x86_64")]
         match REG {
-            16 => c0 = avx512::output_tile(src, TILES * cout, 0, cout, tile.as_mut_ptr()),
-            8 => c0 = avx2::output_tile(src, TILES * cout, 0, cout, tile.as_mut_ptr()),
+            16 => c0 = avx512::output_tile(src, plane(cout), 0, cout, tile.as_mut_ptr()),
+            8 => c0 = avx2::output_tile(src, plane(cout), 0, cout, tile.as_mut_ptr()),
             _ => {}
         }
-        portable::output_tile(src, TILES * cout, c0, cout, tile.as_mut_ptr());
+        portable::output_tile(src, plane(cout), c0, cout, tile.as_mut_ptr());
         // Each row of the tile is up to four neighbouring pixels: one read, one store.
         let cols = T.min(w - T * tx);
         for r in 0..T.min(h - T * ty) {
