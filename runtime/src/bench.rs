@@ -264,16 +264,52 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
     })
 }
 
-/// One spec's budget (`runtime/budgets.toml`).
+/// One spec's budget (`runtime/budgets.toml`): its limits, and the limits that replace
+/// them on one instruction set (`[sam.avx2]`): the ratio to candle depends on the vector
+/// width (candle's GEMM gains less from AVX-512 than the engine does), and absolute times
+/// on the machine.
 #[derive(Debug, Clone, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Budget {
+    pub min_ratio: Option<f64>,
+    pub min_ratio_one: Option<f64>,
+    pub max_ms: Option<f64>,
+    pub min_peak_share: Option<f64>,
+    pub avx512: Option<Limits>,
+    pub avx2: Option<Limits>,
+    pub scalar: Option<Limits>,
+}
+
+/// The floors and ceilings of a budget; those left out are not checked.
+#[derive(Debug, Clone, Copy, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
     pub min_ratio: Option<f64>,
     /// Reference / engine for one forward with a single batch of L queries.
     pub min_ratio_one: Option<f64>,
     pub max_ms: Option<f64>,
     /// Share of the measured FMA peak the engine must reach.
     pub min_peak_share: Option<f64>,
+}
+
+impl Budget {
+    /// The limits on an instruction set (a kernel name's suffix: `avx512`, `avx2`,
+    /// `scalar`): its own where it has them, the spec's otherwise.
+    pub fn on(&self, isa: &str) -> Limits {
+        let own = match isa {
+            "avx512" => self.avx512,
+            "avx2" => self.avx2,
+            "scalar" => self.scalar,
+            _ => None,
+        };
+        let o = own.unwrap_or_default();
+        Limits {
+            min_ratio: o.min_ratio.or(self.min_ratio),
+            min_ratio_one: o.min_ratio_one.or(self.min_ratio_one),
+            max_ms: o.max_ms.or(self.max_ms),
+            min_peak_share: o.min_peak_share.or(self.min_peak_share),
+        }
+    }
 }
 
 /// The budgets shipped with the crate.
@@ -284,6 +320,8 @@ pub const BUDGETS: &str = include_str!("../budgets.toml");
 pub fn check(report: &BenchReport, budgets: &str) -> Result<Vec<String>, String> {
     let all: std::collections::BTreeMap<String, Budget> = toml::from_str(budgets).map_err(|e| format!("budgets: {}", e.message()))?;
     let Some(b) = all.get(&report.spec) else { return Ok(vec![]) };
+    // The report names its attention kernel, `attn_online_f32_d32__avx2`: the ISA follows `__`.
+    let b = b.on(report.isa.rsplit("__").next().unwrap_or(""));
     let mut out = Vec::new();
     if let Some(min) = b.min_ratio {
         match report.ratio() {
@@ -350,5 +388,14 @@ mod tests {
         assert_eq!(check(&report("sam-tiny", 1000.0, None), share).unwrap().len(), 1);
         assert!(check(&report("other", 1e9, None), BUDGETS).unwrap().is_empty());
         assert!(check(&report("sam", 1.0, None), "[sam]\nbogus = 1\n").is_err());
+        // An ISA's limits replace the spec's, the others stay.
+        let per_isa = "[sam]\nmax_ms = 5000.0\nmin_ratio = 10.0\n[sam.avx2]\nmax_ms = 7000.0\n";
+        let mut r = report("sam", 6000.0, Some(120_000.0));
+        assert_eq!(check(&r, per_isa).unwrap().len(), 1); // isa "x": 6000 ms > 5000 ms
+        r.isa = "attn_online_f32_d32__avx2".into();
+        assert!(check(&r, per_isa).unwrap().is_empty());
+        r.reference = Some(Stat { median_ms: 30_000.0, min_ms: 30_000.0, p95_ms: 30_000.0 });
+        assert_eq!(check(&r, per_isa).unwrap().len(), 1); // 5x < the spec's 10x
+        assert!(check(&r, "[sam.avx2]\nbogus = 1\n").is_err());
     }
 }
