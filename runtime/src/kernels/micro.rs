@@ -118,20 +118,25 @@ pub mod avx2 {
         // the panel holds half values, widened as they are loaded.
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm256_setzero_ps(); 2]; R];
-        for g in 0..groups {
-            let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
-            for kk in 0..k {
-                let (b0, b1) = if H {
-                    let h = p as *const u16;
-                    (_mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR) as *const __m128i)), _mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR + 8) as *const __m128i)))
-                } else {
-                    let f = p as *const f32;
-                    (_mm256_loadu_ps(f.add(kk * NR)), _mm256_loadu_ps(f.add(kk * NR + 8)))
-                };
-                for (r, row) in t.iter_mut().enumerate() {
-                    let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
-                    row[0] = _mm256_fmadd_ps(av, b0, row[0]);
-                    row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+        if R == MR && !H {
+            let full = full_tile(groups, k, a, lda, gstride, p as *const f32);
+            t.copy_from_slice(&full[..R]);
+        } else {
+            for g in 0..groups {
+                let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
+                for kk in 0..k {
+                    let (b0, b1) = if H {
+                        let h = p as *const u16;
+                        (_mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR) as *const __m128i)), _mm256_cvtph_ps(_mm_loadu_si128(h.add(kk * NR + 8) as *const __m128i)))
+                    } else {
+                        let f = p as *const f32;
+                        (_mm256_loadu_ps(f.add(kk * NR)), _mm256_loadu_ps(f.add(kk * NR + 8)))
+                    };
+                    for (r, row) in t.iter_mut().enumerate() {
+                        let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                        row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+                        row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+                    }
                 }
             }
         }
@@ -154,6 +159,66 @@ pub mod avx2 {
                 }
             }
         }
+    }
+
+    /// One k step of the full tile: the panel row, then a broadcast and two FMAs per A row
+    /// (row r at `a{3·(r/3)} + (r%3)·lda`); `$u` is the step within the unrolled body.
+    macro_rules! step {
+        ($u:literal) => {
+            concat!(
+                "vmovups {b0}, [{p} + 64*", $u, "]\n",
+                "vmovups {b1}, [{p} + 64*", $u, " + 32]\n",
+                "vbroadcastss {t}, [{a0} + 4*", $u, "]\n", "vfmadd231ps {c0}, {t}, {b0}\n", "vfmadd231ps {c1}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a0} + {l} + 4*", $u, "]\n", "vfmadd231ps {c2}, {t}, {b0}\n", "vfmadd231ps {c3}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a0} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c4}, {t}, {b0}\n", "vfmadd231ps {c5}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a3} + 4*", $u, "]\n", "vfmadd231ps {c6}, {t}, {b0}\n", "vfmadd231ps {c7}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a3} + {l} + 4*", $u, "]\n", "vfmadd231ps {c8}, {t}, {b0}\n", "vfmadd231ps {c9}, {t}, {b1}\n",
+                "vbroadcastss {t}, [{a3} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c10}, {t}, {b0}\n", "vfmadd231ps {c11}, {t}, {b1}\n",
+            )
+        };
+    }
+
+    /// The full 6 × 16 tile on f32 panels, in assembly, as AVX-512's: two row pointers,
+    /// `lda` in a register, the k steps unrolled by four.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn full_tile(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32) -> [[__m256; 2]; MR] {
+        let z = _mm256_setzero_ps();
+        let (mut c0, mut c1, mut c2, mut c3, mut c4, mut c5) = (z, z, z, z, z, z);
+        let (mut c6, mut c7, mut c8, mut c9, mut c10, mut c11) = (z, z, z, z, z, z);
+        for g in 0..groups {
+            let a0 = a.add(g * gstride);
+            let a3 = a0.add(3 * lda);
+            // SAFETY: the caller's bounds cover rows a + r·lda, r < 6, k values each, and
+            // k panel rows of 16 floats; only the named registers change.
+            std::arch::asm!(
+                "test {n4}, {n4}",
+                "jz 3f",
+                "2:",
+                step!(0), step!(1), step!(2), step!(3),
+                "add {a0}, 16", "add {a3}, 16",
+                "add {p}, 256",
+                "dec {n4}",
+                "jnz 2b",
+                "3:",
+                "test {n1}, {n1}",
+                "jz 5f",
+                "4:",
+                step!(0),
+                "add {a0}, 4", "add {a3}, 4",
+                "add {p}, 64",
+                "dec {n1}",
+                "jnz 4b",
+                "5:",
+                a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _,
+                p = inout(reg) p.add(g * k * NR) => _, n4 = inout(reg) k / 4 => _, n1 = inout(reg) k % 4 => _, l = in(reg) lda * 4,
+                b0 = out(ymm_reg) _, b1 = out(ymm_reg) _, t = out(ymm_reg) _,
+                c0 = inout(ymm_reg) c0, c1 = inout(ymm_reg) c1, c2 = inout(ymm_reg) c2, c3 = inout(ymm_reg) c3,
+                c4 = inout(ymm_reg) c4, c5 = inout(ymm_reg) c5, c6 = inout(ymm_reg) c6, c7 = inout(ymm_reg) c7,
+                c8 = inout(ymm_reg) c8, c9 = inout(ymm_reg) c9, c10 = inout(ymm_reg) c10, c11 = inout(ymm_reg) c11,
+                options(nostack, readonly),
+            );
+        }
+        [[c0, c1], [c2, c3], [c4, c5], [c6, c7], [c8, c9], [c10, c11]]
     }
 
     entry_points!(dispatch);
