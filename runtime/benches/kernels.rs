@@ -13,7 +13,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use sam_runtime::engine::ops::{self, AttnScratch};
 use sam_runtime::engine::threads::{PerThread, Threads};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::kernels::{pack_b_transposed, packed_len, Elem, Isa, Panels};
+use sam_runtime::kernels::{pack_b_transposed, packed_len, Buf, Elem, Isa, Panels};
 use sam_runtime::weights::SplitMix;
 
 fn rand(n: usize, seed: u64) -> Vec<f32> {
@@ -61,8 +61,8 @@ fn linear(c: &mut Criterion) {
         kern.linear_gemm = gen.linear_gemm;
         let (x, w) = (rand(m * k, 1), rand(n * k, 2));
         let lin = sam_runtime::engine::pack::Linear::<f32>::new(&w, vec![0.0; n], n, k, kern.gemm.nr);
-        let mut y = vec![0.0; m * n];
-        let stage = PerThread::new(th.count(), Vec::new);
+        let mut y = Buf::<f32>::zeroed(m * n);
+        let stage = PerThread::new(th.count(), Buf::new);
         g.throughput(Throughput::Elements((2 * m * n * k) as u64));
         g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::linear(&kern, &th, &lin, &x, k, m, &mut y, n, &stage)));
         let (xt, wt) = (Tensor::from_slice(&x, (m, k), &Device::Cpu).unwrap(), Tensor::from_slice(&w, (n, k), &Device::Cpu).unwrap());
@@ -79,10 +79,10 @@ fn attention(c: &mut Criterion) {
     for &(name, spec, nq, nk, d, heads) in &ATTENTION {
         let (q, k, v) = (rand(nq * d, 3), rand(nk * d, 4), rand(nk * d, 5));
         let (kl, vl) = ops::heads_len(&kern, nk, d, heads);
-        let (mut kp, mut vp) = (vec![0.0; kl], vec![0.0; vl]);
+        let (mut kp, mut vp) = (Buf::zeroed(kl), Buf::zeroed(vl));
         ops::pack_heads(&kern, &th, &k, &v, nk, d, heads, &mut kp, &mut vp);
         let sc = PerThread::new(th.count(), || AttnScratch::new(d / heads));
-        let mut out = vec![0.0; nq * d];
+        let mut out = Buf::zeroed(nq * d);
         g.throughput(Throughput::Elements((4 * nq * nk * d) as u64));
         // The generated kernel the engine runs for this spec (head width and score-tile
         // depth fixed), and the generic one it falls back to for a spec not compiled in.
@@ -115,7 +115,7 @@ fn correlation(c: &mut Criterion) {
     for &(name, lq, t, d) in &[("sam 1024 x 19200", 1024usize, 19200usize, 256usize), ("sam-tiny 256 x 10800", 256, 10800, 128)] {
         let (q, h) = (rand(lq * d, 6), rand(t * d, 7));
         let nr = kern.gemm.nr;
-        let mut hp = vec![0.0; packed_len(d, t, nr)];
+        let mut hp = Buf::zeroed(packed_len(d, t, nr));
         pack_b_transposed(&mut hp, &h, d, t, d, nr);
         let sc = PerThread::new(th.count(), || AttnScratch::new(32));
         let mut best = vec![(0usize, 0f32); lq];
@@ -148,7 +148,7 @@ fn conv(c: &mut Criterion) {
         let mut kern = isa.kernels().unwrap();
         let gen = if name.starts_with("sam-tiny") { sam_runtime::engine::compiled::sam_tiny_f32::kernels(isa) } else { sam_runtime::engine::compiled::sam_f32::kernels(isa) };
         kern.conv_gemm = gen.conv_gemm;
-        let x = rand(h * w * cin, 8);
+        let x = Buf::from_slice(&rand(h * w * cin, 8));
         let wt = rand(cout * cin * k * k, 9);
         let mut t = BTreeMap::new();
         t.insert("p.conv.weight".to_string(), (vec![cout, cin, k, k], wt.clone()));
@@ -157,8 +157,8 @@ fn conv(c: &mut Criterion) {
         }
         let weights = sam_runtime::weights::Weights { tensors: t };
         let cv = sam_runtime::engine::pack::Conv::<f32>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, true, kern.gemm.nr, true);
-        let sc = PerThread::new(th.count(), || vec![0.0; ops::conv_scratch(&cv)]);
-        let mut y = vec![0.0; (h / stride) * (w / stride) * cout];
+        let sc = PerThread::new(th.count(), || Buf::zeroed(ops::conv_scratch(&cv)));
+        let mut y = Buf::<f32>::zeroed((h / stride) * (w / stride) * cout);
         g.throughput(Throughput::Elements((2 * (h / stride) * (w / stride) * cout * cin * k * k) as u64));
         g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::conv(&kern, &th, &cv, &x, h, w, &mut y, None, true, &sc)));
         let xt = Tensor::from_slice(&x, (1, cin, h, w), &Device::Cpu).unwrap();

@@ -7,7 +7,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::kernels::Isa;
+use sam_runtime::kernels::{Buf, Isa};
 use sam_runtime::pipeline::{load_image, prepare, Prepared};
 use sam_runtime::reference::{self, Sam};
 use sam_runtime::weights;
@@ -279,7 +279,7 @@ fn engine_structured_kernels_keep_positional_halves_bit_identical() {
         for (name, out, inp) in [("latent.self.0.v", [half, half], [half, half]), ("latent.self.0.mlp.up", [f / 2, f / 2], [half, half])] {
             let s = SLinear::<f32>::load(&w, name, mask, out, inp, kern.gemm.nr);
             let (mut a, mut b) = (vec![0.0; n * s.out], vec![0.0; n * s.out]);
-            let stage = PerThread::new(2, Vec::new);
+            let stage = PerThread::new(2, Buf::new);
             ops::slinear(&kern, &th, &s, &x, n, &mut a, &stage);
             ops::slinear(&kern, &th, &s, &x2, n, &mut b, &stage);
             assert_eq!(pos(&a, s.out), pos(&b, s.out), "{isa:?} {name}");

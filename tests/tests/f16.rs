@@ -12,7 +12,7 @@ use sam_runtime::engine::ops::{self, AttnScratch};
 use sam_runtime::engine::pack::SLinear;
 use sam_runtime::engine::threads::{PerThread, Threads};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::kernels::{f16, pack_b, packed_len, Elem, Isa, Panels};
+use sam_runtime::kernels::{f16, pack_b, packed_len, Buf, Elem, Isa, Panels};
 use sam_runtime::pipeline::{load_image, prepare, Prepared};
 use sam_runtime::weights::{self, SplitMix};
 use sam_spec::Spec;
@@ -149,7 +149,7 @@ fn f16_structured_kernels_keep_positional_halves_bit_identical() {
         let th = Threads::new(2).unwrap();
         for (name, out, inp) in [("latent.self.0.v", [half, half], [half, half]), ("latent.self.0.mlp.up", [f / 2, f / 2], [half, half])] {
             let s = SLinear::<f16>::load(&w, name, &spec.structure.value, out, inp, kern.gemm.nr);
-            let stage = PerThread::new(2, || vec![0f32; ops::ROWS * 2 * (d + f)]);
+            let stage = PerThread::new(2, || Buf::zeroed(ops::ROWS * 2 * (d + f)));
             // Half in, half out (the target projections) and half in, f32 out.
             let (mut a, mut b) = (vec![f16::ZERO; n * s.out], vec![f16::ZERO; n * s.out]);
             ops::slinear(&kern, &th, &s, &x, n, &mut a, &stage);

@@ -10,7 +10,7 @@ use candle_core::{Device, Tensor, D};
 use proptest::prelude::*;
 use sam_runtime::engine::ops::{self, AttnScratch};
 use sam_runtime::engine::threads::{PerThread, Threads};
-use sam_runtime::kernels::{pack_b_transposed, packed_len, Isa, Panels};
+use sam_runtime::kernels::{pack_b_transposed, packed_len, Buf, Isa, Panels};
 use sam_runtime::weights::{SplitMix, Weights};
 
 fn rand(n: usize, rng: &mut SplitMix, s: f32) -> Vec<f32> {
@@ -140,7 +140,7 @@ fn check_conv(cin: usize, cout: usize, k: usize, stride: usize, h: usize, w: usi
             let kern = isa.kernels().unwrap();
             let th = Threads::new(2).unwrap();
             let conv = sam_runtime::engine::pack::Conv::<f32>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, relu, kern.gemm.nr, wino);
-            let sc = PerThread::new(2, || vec![0.0; ops::conv_scratch(&conv)]);
+            let sc = PerThread::new(2, || Buf::zeroed(ops::conv_scratch(&conv)));
             let mut out = vec![0.0; want.len()];
             ops::conv(&kern, &th, &conv, &xn, h, w, &mut out, Some(&rn), relu, &sc);
             let e = max_diff(&out, &want) / want.iter().fold(1f32, |a, v| a.max(v.abs()));
@@ -181,7 +181,7 @@ proptest! {
             for isa in Isa::available() {
                 let kern = isa.kernels().unwrap();
                 let th = Threads::new(2).unwrap();
-                let stage = PerThread::new(2, || vec![0.0; ops::up_stage(c)]);
+                let stage = PerThread::new(2, || Buf::zeroed(ops::up_stage(c)));
                 let mut out = dst.clone();
                 ops::add_upsampled(&kern, &th, &mut out, h, w, c, &src, s, mode, &stage);
                 let e = max_diff(&out, &want);

@@ -15,7 +15,8 @@ pub mod winograd;
 
 use sam_spec::{Layout, Spec, TOKEN_STRIDE};
 
-use crate::kernels::{pack_b_transposed, packed_len, Elem, Isa, Kernels, Panels};
+use crate::kernels::buf::Zeroed;
+use crate::kernels::{pack_b_transposed, packed_len, Buf, Elem, Isa, Kernels, Panels};
 use crate::pipeline::Prepared;
 use crate::weights::{Weights, WeightsError};
 use ops::{AttnScratch, Stage, ROWS};
@@ -118,16 +119,16 @@ pub struct EncodedImage<E = f32> {
     pub width: usize,
     pub height: usize,
     /// `[T × D]` tokens, T = (height/4)·(width/4), row-major over the grid.
-    pub tokens: Vec<E>,
+    pub tokens: Buf<E>,
     /// `[height·width × F]` refinement features (empty without refinement).
-    pub refine: Vec<E>,
+    pub refine: Buf<E>,
     target_ready: bool,
-    in_kp: Vec<E>,
-    in_vp: Vec<E>,
-    out_q: Vec<E>,
+    in_kp: Buf<E>,
+    in_vp: Buf<E>,
+    out_q: Buf<E>,
 }
 
-impl<E> EncodedImage<E> {
+impl<E: Zeroed> EncodedImage<E> {
     pub fn grid(&self) -> (usize, usize) {
         (self.height / TOKEN_STRIDE, self.width / TOKEN_STRIDE)
     }
@@ -145,28 +146,28 @@ impl<E> EncodedImage<E> {
 /// Buffers reused across calls; they grow to the largest input seen and then stay.
 /// Image-sized ones hold `E`; the per-batch latent buffers (`(M + L) × D`) stay f32.
 pub struct Workspace<E = f32> {
-    img: Vec<f32>,
-    cnn: [Vec<E>; 4],
-    lat: Vec<E>,
+    img: Buf<f32>,
+    cnn: [Buf<E>; 4],
+    lat: Buf<E>,
     /// FPN sums of the coarser resolutions (the finest sum is the output itself).
-    levels: Vec<Vec<E>>,
-    pe: [Vec<f32>; 2],
-    x: Vec<f32>,
-    q: Vec<f32>,
-    k: Vec<f32>,
-    v: Vec<f32>,
-    att: Vec<f32>,
-    tmp: Vec<f32>,
-    kp: Vec<f32>,
-    vp: Vec<f32>,
-    tk: Vec<E>,
-    tv: Vec<E>,
-    tq: Vec<E>,
-    hp: Vec<E>,
+    levels: Vec<Buf<E>>,
+    pe: [Buf<f32>; 2],
+    x: Buf<f32>,
+    q: Buf<f32>,
+    k: Buf<f32>,
+    v: Buf<f32>,
+    att: Buf<f32>,
+    tmp: Buf<f32>,
+    kp: Buf<f32>,
+    vp: Buf<f32>,
+    tk: Buf<E>,
+    tv: Buf<E>,
+    tq: Buf<E>,
+    hp: Buf<E>,
     best: Vec<(usize, f32)>,
     attn: PerThread<AttnScratch>,
-    conv: PerThread<Vec<f32>>,
-    mlp: PerThread<Vec<f32>>,
+    conv: PerThread<Buf<f32>>,
+    mlp: PerThread<Buf<f32>>,
     stage: Stage,
 }
 
@@ -182,10 +183,8 @@ impl<E: Elem> Workspace<E> {
     }
 }
 
-fn ensure<T: Copy + Default>(v: &mut Vec<T>, n: usize) {
-    if v.len() < n {
-        v.resize(n, T::default());
-    }
+fn ensure<T: Zeroed>(v: &mut Buf<T>, n: usize) {
+    v.ensure(n);
 }
 
 /// The matches of one batch, in query order. Capacity is reused across batches.
@@ -291,28 +290,28 @@ impl<E: Elem> Engine<E> {
         // or the refinement's two descriptors.
         let stage = (ROWS * lin + 2 * ROWS * d).max(ops::up_stage(self.spec.refinement.fpn_channels.max(widest)));
         Workspace {
-            img: vec![],
+            img: Buf::new(),
             cnn: Default::default(),
-            lat: vec![],
-            levels: vec![vec![]; coarse_levels],
+            lat: Buf::new(),
+            levels: (0..coarse_levels).map(|_| Buf::new()).collect(),
             pe: Default::default(),
-            x: vec![],
-            q: vec![],
-            k: vec![],
-            v: vec![],
-            att: vec![],
-            tmp: vec![],
-            kp: vec![],
-            vp: vec![],
-            tk: vec![],
-            tv: vec![],
-            tq: vec![],
-            hp: vec![],
+            x: Buf::new(),
+            q: Buf::new(),
+            k: Buf::new(),
+            v: Buf::new(),
+            att: Buf::new(),
+            tmp: Buf::new(),
+            kp: Buf::new(),
+            vp: Buf::new(),
+            tk: Buf::new(),
+            tv: Buf::new(),
+            tq: Buf::new(),
+            hp: Buf::new(),
             best: vec![],
             attn: PerThread::new(n, || AttnScratch::new(dh)),
-            conv: PerThread::new(n, || vec![0.0; conv]),
-            mlp: PerThread::new(n, || vec![0.0; ROWS * (f + d)]),
-            stage: PerThread::new(n, || vec![0.0; stage]),
+            conv: PerThread::new(n, || Buf::zeroed(conv)),
+            mlp: PerThread::new(n, || Buf::zeroed(ROWS * (f + d))),
+            stage: PerThread::new(n, || Buf::zeroed(stage)),
         }
     }
 
@@ -416,7 +415,7 @@ impl<E: Elem> Engine<E> {
     /// convolution reads the f32 image itself (its few channels would make widening
     /// patch by patch costly); otherwise the image is stored as `E` first.
     #[allow(clippy::type_complexity)]
-    fn run_cnn(&self, cnn: &Cnn<E>, h: usize, w: usize, cin: usize, ws: &mut Workspace<E>, mut fpn: Option<(&Vec<pack::Linear<E>>, &mut Vec<E>)>) {
+    fn run_cnn(&self, cnn: &Cnn<E>, h: usize, w: usize, cin: usize, ws: &mut Workspace<E>, mut fpn: Option<(&Vec<pack::Linear<E>>, &mut Buf<E>)>) {
         let (k, th, up) = (&self.kern, &self.th, self.spec.refinement.fpn_upsample);
         // The largest activation: any stage's input or output, at the input's resolution.
         let mut max_px_c = 0;

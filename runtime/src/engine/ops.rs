@@ -7,11 +7,11 @@
 use super::pack::{Conv, Linear, NormW, SLinear};
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::elem::{read, view_as, Elem};
-use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Gemm, Kernels, Panels};
+use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Buf, Gemm, Kernels, Panels};
 use sam_spec::Upsample;
 
 /// Per-thread f32 staging for the ops that read or write half buffers.
-pub type Stage = PerThread<Vec<f32>>;
+pub type Stage = PerThread<Buf<f32>>;
 
 /// Rows per task for token-wise ops.
 pub const ROWS: usize = 64;
@@ -159,18 +159,18 @@ pub fn heads_len(kern: &Kernels, nk: usize, d: usize, heads: usize) -> (usize, u
 
 /// Per-thread attention scratch (`qb`: a widened query block, `ob`: one output row's half).
 pub struct AttnScratch {
-    s: Vec<f32>,
-    o: Vec<f32>,
-    m: Vec<f32>,
-    l: Vec<f32>,
-    qb: Vec<f32>,
-    ob: Vec<f32>,
+    s: Buf<f32>,
+    o: Buf<f32>,
+    m: Buf<f32>,
+    l: Buf<f32>,
+    qb: Buf<f32>,
+    ob: Buf<f32>,
 }
 
 impl AttnScratch {
     pub fn new(dh: usize) -> Self {
         let rows = GQ * BQ;
-        AttnScratch { s: vec![0.0; BQ * BK], o: vec![0.0; rows * dh], m: vec![0.0; rows], l: vec![0.0; rows], qb: vec![0.0; rows * dh], ob: vec![0.0; dh] }
+        AttnScratch { s: Buf::zeroed(BQ * BK), o: Buf::zeroed(rows * dh), m: Buf::zeroed(rows), l: Buf::zeroed(rows), qb: Buf::zeroed(rows * dh), ob: Buf::zeroed(dh) }
     }
 }
 
@@ -323,7 +323,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
     y: &mut [Y],
     residual: Option<&[Y]>,
     relu: bool,
-    scratch: &PerThread<Vec<f32>>,
+    scratch: &PerThread<Buf<f32>>,
 ) {
     if let Some(wg) = &c.wino {
         return wg.run(kern, th, x, h, w, &c.lin.bias, y, residual, relu, scratch);

@@ -3,7 +3,7 @@
 
 use sam_spec::{Cnn as CnnSpec, Layout, Mask, NormKind, Spec, Stage, BLOCK_NAMES};
 
-use crate::kernels::{pack_b, pack_b_transposed, packed_len, Elem, Panels};
+use crate::kernels::{pack_b, pack_b_transposed, packed_len, Buf, Elem, Panels};
 use crate::weights::Weights;
 
 const BN_EPS: f32 = 1e-5;
@@ -16,7 +16,7 @@ fn get<'a>(w: &'a Weights, name: &str) -> &'a [f32] {
 /// `y = x Wᵀ + b` with W packed as `Bᵀ` panels of the storage type (biases stay f32).
 #[derive(Debug, Clone)]
 pub struct Linear<W = f32> {
-    pub packed: Vec<W>,
+    pub packed: Buf<W>,
     pub k: usize,
     pub n: usize,
     pub nr: usize,

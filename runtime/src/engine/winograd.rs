@@ -8,7 +8,7 @@
 //! streams it once per task of up to `TILES` tiles, 16 FLOPs per byte ([`tiles_per_task`]).
 
 use super::threads::{PerThread, SyncPtr, Threads};
-use crate::kernels::{pack_b, packed_len, Elem, Kernels, Panels};
+use crate::kernels::{pack_b, packed_len, Buf, Elem, Kernels, Panels};
 pub use crate::kernels::winograd::{plane, P, T, TILES};
 
 
@@ -45,7 +45,7 @@ fn cache_size(s: &str) -> Option<usize> {
 #[derive(Debug, Clone)]
 pub struct Winograd<W = f32> {
     /// 36 packed `[cin × cout]` matrices `U_ξ`.
-    packed: Vec<W>,
+    packed: Buf<W>,
     plen: usize,
     cin: usize,
     cout: usize,
@@ -114,7 +114,7 @@ impl<W: Elem> Winograd<W> {
         y: &mut [Y],
         residual: Option<&[Y]>,
         relu: bool,
-        scratch: &PerThread<Vec<f32>>,
+        scratch: &PerThread<Buf<f32>>,
     ) {
         let (cin, cout) = (self.cin, self.cout);
         let (th_, tw) = (h.div_ceil(T), w.div_ceil(T));

@@ -12,7 +12,7 @@ use super::Kernels;
 pub use half::f16;
 
 /// A storage element. `f32`'s conversions are the identity and cost nothing.
-pub trait Elem: Copy + Default + Send + Sync + PartialEq + std::fmt::Debug + 'static {
+pub trait Elem: super::buf::Zeroed + Default + Send + Sync + PartialEq + std::fmt::Debug + 'static {
     /// `f32` or `f16`: kernel and variant names.
     const DTYPE: &'static str;
     const IS_F32: bool;

@@ -2,6 +2,7 @@
 //! AVX-512 paths; the instruction set is chosen once, when an engine is built, as a table
 //! of function pointers ([`Kernels`]), never in the hot path. Names say op, dtype and ISA.
 
+pub mod buf;
 pub mod elem;
 pub mod elementwise;
 pub mod gemm;
@@ -9,6 +10,7 @@ pub mod micro;
 pub mod peak;
 pub mod winograd;
 
+pub use buf::Buf;
 pub use elem::{f16, Elem};
 pub use gemm::{pack_b, pack_b_transposed, packed_len, Gemm, Panels};
 
