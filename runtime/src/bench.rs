@@ -274,6 +274,7 @@ pub struct Budget {
     pub min_ratio: Option<f64>,
     pub min_ratio_one: Option<f64>,
     pub max_ms: Option<f64>,
+    pub at_peak_gflops: Option<f64>,
     pub min_peak_share: Option<f64>,
     pub avx512: Option<Limits>,
     pub avx2: Option<Limits>,
@@ -288,6 +289,10 @@ pub struct Limits {
     /// Reference / engine for one forward with a single batch of L queries.
     pub min_ratio_one: Option<f64>,
     pub max_ms: Option<f64>,
+    /// The FMA peak of the machine `max_ms` was set on: on another machine the ceiling
+    /// scales by this over the peak measured in the same run (a machine with half the
+    /// peak gets twice the time); without it `max_ms` is taken as it is.
+    pub at_peak_gflops: Option<f64>,
     /// Share of the measured FMA peak the engine must reach.
     pub min_peak_share: Option<f64>,
 }
@@ -307,6 +312,8 @@ impl Budget {
             min_ratio: o.min_ratio.or(self.min_ratio),
             min_ratio_one: o.min_ratio_one.or(self.min_ratio_one),
             max_ms: o.max_ms.or(self.max_ms),
+            // A ceiling and the peak it was set at belong together.
+            at_peak_gflops: if o.max_ms.is_some() { o.at_peak_gflops } else { o.at_peak_gflops.or(self.at_peak_gflops) },
             min_peak_share: o.min_peak_share.or(self.min_peak_share),
         }
     }
@@ -338,8 +345,12 @@ pub fn check(report: &BenchReport, budgets: &str) -> Result<Vec<String>, String>
         }
     }
     if let Some(max) = b.max_ms {
+        let (max, at) = match b.at_peak_gflops {
+            Some(p) => (max * p / report.peak_gflops, format!(" ({max} ms at a {p} GFLOP/s peak, this run's {:.0})", report.peak_gflops)),
+            None => (max, String::new()),
+        };
         if report.generated_ms() > max {
-            out.push(format!("match_grid {:.0} ms is over the budget of {max} ms", report.generated_ms()));
+            out.push(format!("match_grid {:.0} ms is over the budget of {max:.0} ms{at}", report.generated_ms()));
         }
     }
     if let Some(min) = b.min_peak_share {
@@ -381,8 +392,9 @@ mod tests {
     fn budgets_flag_every_broken_floor() {
         // 100 GFLOP in 1000 ms = 100 GFLOP/s = 50% of peak.
         assert!(check(&report("sam", 1000.0, Some(20_000.0)), BUDGETS).unwrap().is_empty());
-        let broken = check(&report("sam", 6000.0, Some(30_000.0)), BUDGETS).unwrap();
-        assert_eq!(broken.len(), 3, "{broken:?}"); // 5x < 10x, 5x < 8x for one batch, 6000 ms > 5000 ms
+        let broken = check(&report("sam", 11_000.0, Some(55_000.0)), BUDGETS).unwrap();
+        // 5x < 10x, 5x < 8x for one batch, 11,000 ms > 5000 ms at a 405 peak = 10,125 at 200
+        assert_eq!(broken.len(), 3, "{broken:?}");
         assert_eq!(check(&report("sam", 1000.0, None), BUDGETS).unwrap().len(), 2);
         let share = "[sam-tiny]\nmin_peak_share = 0.6\n";
         assert_eq!(check(&report("sam-tiny", 1000.0, None), share).unwrap().len(), 1);
@@ -397,5 +409,14 @@ mod tests {
         r.reference = Some(Stat { median_ms: 30_000.0, min_ms: 30_000.0, p95_ms: 30_000.0 });
         assert_eq!(check(&r, per_isa).unwrap().len(), 1); // 5x < the spec's 10x
         assert!(check(&r, "[sam.avx2]\nbogus = 1\n").is_err());
+        // A ceiling set at a 400 GFLOP/s peak doubles on this report's 200.
+        let scaled = "[sam]\nmax_ms = 4000.0\nat_peak_gflops = 400.0\n";
+        assert!(check(&report("sam", 7900.0, None), scaled).unwrap().is_empty());
+        let over = check(&report("sam", 8100.0, None), scaled).unwrap();
+        assert_eq!(over, vec!["match_grid 8100 ms is over the budget of 8000 ms (4000 ms at a 400 GFLOP/s peak, this run's 200)".to_string()]);
+        // An ISA's own ceiling without a peak is taken as it is, not scaled by the spec's.
+        let mut r = report("sam", 6000.0, None);
+        r.isa = "attn_online_f32_d32__avx2".into();
+        assert_eq!(check(&r, "[sam]\nmax_ms = 4000.0\nat_peak_gflops = 400.0\n[sam.avx2]\nmax_ms = 5000.0\n").unwrap().len(), 1);
     }
 }
