@@ -15,6 +15,9 @@
 //!   images and queries are checked with typed errors.
 //! - **The reference is the oracle.** The candle graph (`reference`, feature `reference`)
 //!   is the independent computation the engine is tested against.
+//! - **Memory is planned, once.** Weights are packed at load; every activation and scratch
+//!   buffer is a cache-line aligned [`kernels::Buf`] sized for the largest input seen, so
+//!   steady-state inference allocates nothing and no vector load straddles two lines.
 
 // Kernels take many scalar sizes by design.
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
