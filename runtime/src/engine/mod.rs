@@ -183,10 +183,6 @@ impl<E: Elem> Workspace<E> {
     }
 }
 
-fn ensure<T: Zeroed>(v: &mut Buf<T>, n: usize) {
-    v.ensure(n);
-}
-
 /// The matches of one batch, in query order. Capacity is reused across batches.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct BatchMatches {
@@ -343,14 +339,14 @@ impl<E: Elem> Engine<E> {
         let (gh, gw) = out.grid();
         let t = gh * gw;
         let d = s.d_model();
-        ensure(&mut ws.img, w * h * c);
+        ws.img.ensure(w * h * c);
         for (i, px) in ws.img[..w * h * c].chunks_exact_mut(c).enumerate() {
             for (ch, v) in px.iter_mut().enumerate() {
                 *v = img.data[ch * w * h + i];
             }
         }
         // Backbone → visual half of the tokens.
-        ensure(&mut out.tokens, t * d);
+        out.tokens.ensure(t * d);
         let cv = s.visual_channels();
         self.run_cnn(&self.model.backbone, h, w, c, ws, None);
         {
@@ -362,8 +358,8 @@ impl<E: Elem> Engine<E> {
         // Positional encoding of the grid (f32: T × a few dozen channels).
         let [pa, pb] = &mut ws.pe;
         let widest = self.model.positional.iter().map(|l| l.n).max().unwrap_or(2).max(2);
-        ensure(pa, t * widest);
-        ensure(pb, t * widest);
+        pa.ensure(t * widest);
+        pb.ensure(t * widest);
         let (cx, cy, sc) = (w as f32 / 2.0, h as f32 / 2.0, 0.7 * w.max(h) as f32);
         for r in 0..gh {
             for col in 0..gw {
@@ -405,7 +401,7 @@ impl<E: Elem> Engine<E> {
         if let Some((cnn, laterals)) = &self.model.refinement {
             let (w, h, c) = (out.width, out.height, self.spec.input.color.channels());
             let fc = self.spec.refinement.fpn_channels;
-            ensure(&mut out.refine, w * h * fc);
+            out.refine.ensure(w * h * fc);
             self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
         }
     }
@@ -426,7 +422,7 @@ impl<E: Elem> Engine<E> {
             s = st;
         }
         for b in ws.cnn.iter_mut() {
-            ensure(b, max_px_c);
+            b.ensure(max_px_c);
         }
         let Workspace { img, cnn: bufs, lat, levels: lvl, conv: scratch, stage, .. } = ws;
         // FPN: the strides of the coarse sums started so far, `lvl[i]` at `1/strides[i]` (the
@@ -484,13 +480,13 @@ impl<E: Elem> Engine<E> {
                 let dst: &mut [E] = if st == 1 {
                     &mut out[..n]
                 } else {
-                    ensure(&mut lvl[nl - 1], n);
+                    lvl[nl - 1].ensure(n);
                     &mut lvl[nl - 1][..n]
                 };
                 if fresh {
                     ops::linear(k, th, l, cur, l.k, ch * cw, dst, l.n, stage);
                 } else {
-                    ensure(lat, n);
+                    lat.ensure(n);
                     ops::linear(k, th, l, cur, l.k, ch * cw, lat, l.n, stage);
                     ops::add_upsampled(k, th, dst, ch, cw, l.n, lat, 1, up, stage);
                 }
@@ -523,17 +519,17 @@ impl<E: Elem> Engine<E> {
         let (d, heads) = (s.d_model(), s.latent.heads);
         let t = enc.tokens_len();
         if let Some(a) = &self.model.input_ca {
-            ensure(&mut ws.tk, t * d);
-            ensure(&mut ws.tv, t * d);
+            ws.tk.ensure(t * d);
+            ws.tv.ensure(t * d);
             ops::linear(k, th, &a.k, &enc.tokens, d, t, &mut ws.tk, d, &ws.stage);
             ops::slinear(k, th, &a.v, &enc.tokens, t, &mut ws.tv, &ws.stage);
             let (kl, vl) = ops::heads_len(k, t, d, heads);
-            ensure(&mut enc.in_kp, kl);
-            ensure(&mut enc.in_vp, vl);
+            enc.in_kp.ensure(kl);
+            enc.in_vp.ensure(vl);
             ops::pack_heads(k, th, &ws.tk, &ws.tv, t, d, heads, &mut enc.in_kp, &mut enc.in_vp);
         }
         if let Some(a) = &self.model.output_ca {
-            ensure(&mut enc.out_q, t * d);
+            enc.out_q.ensure(t * d);
             ops::linear(k, th, &a.q, &enc.tokens, d, t, &mut enc.out_q, d, &ws.stage);
         }
         enc.target_ready = true;
@@ -568,7 +564,7 @@ impl<E: Elem> Engine<E> {
         let t = target.tokens_len();
         let (_, sgw) = source.grid();
         for b in [&mut ws.x, &mut ws.q, &mut ws.k, &mut ws.v, &mut ws.att, &mut ws.tmp] {
-            ensure(b, n * d);
+            b.ensure(n * d);
         }
         // Latents, then the query descriptors.
         ws.x[..m * d].copy_from_slice(&self.model.latents);
@@ -582,8 +578,8 @@ impl<E: Elem> Engine<E> {
             self.attention_tail(a, ws, n, eps);
         }
         let (kl, vl) = ops::heads_len(k, n, d, heads);
-        ensure(&mut ws.kp, kl);
-        ensure(&mut ws.vp, vl);
+        ws.kp.ensure(kl);
+        ws.vp.ensure(vl);
         for a in &self.model.self_layers {
             ops::linear(k, th, &a.q, &ws.x, d, n, &mut ws.q, d, &ws.stage);
             ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d, &ws.stage);
@@ -595,13 +591,13 @@ impl<E: Elem> Engine<E> {
         // Output cross-attention: the target reads the latents; its output projection and
         // norm are fused with the packing of the correlation's panels, block by block.
         let nr = k.gemm.nr;
-        ensure(&mut ws.hp, packed_len(d, t, nr));
+        ws.hp.ensure(packed_len(d, t, nr));
         match &self.model.output_ca {
             Some(a) => {
                 ops::linear(k, th, &a.k, &ws.x, d, n, &mut ws.k, d, &ws.stage);
                 ops::slinear(k, th, &a.v, &ws.x, n, &mut ws.v, &ws.stage);
                 ops::pack_heads(k, th, &ws.k, &ws.v, n, d, heads, &mut ws.kp, &mut ws.vp);
-                ensure(&mut ws.tq, t * d);
+                ws.tq.ensure(t * d);
                 (self.sk.attn_out)(k, th, &target.out_q, t, d, heads, &ws.kp, &ws.vp, n, &mut ws.tq, &ws.attn);
                 let hptr = SyncPtr::new(&mut ws.hp);
                 let (tq, stage) = (&ws.tq, &ws.stage);

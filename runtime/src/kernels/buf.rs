@@ -35,13 +35,15 @@ pub struct Buf<T> {
     _t: PhantomData<T>,
 }
 
-impl<T: Zeroed> Buf<T> {
-    const PER_LINE: usize = 64 / std::mem::size_of::<T>();
-
+impl<T> Buf<T> {
     /// An empty buffer (no allocation).
     pub const fn new() -> Self {
         Buf { lines: Vec::new(), len: 0, _t: PhantomData }
     }
+}
+
+impl<T: Zeroed> Buf<T> {
+    const PER_LINE: usize = 64 / std::mem::size_of::<T>();
 
     /// `n` zeros.
     pub fn zeroed(n: usize) -> Self {
@@ -73,7 +75,7 @@ impl<T: Zeroed> Buf<T> {
 
 impl<T> Default for Buf<T> {
     fn default() -> Self {
-        Buf { lines: Vec::new(), len: 0, _t: PhantomData }
+        Buf::new()
     }
 }
 
