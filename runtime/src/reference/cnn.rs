@@ -6,6 +6,8 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use sam_spec::{Cnn as CnnSpec, Stage, Upsample};
 
+use super::train_conv::conv2d_train;
+
 const BN_EPS: f64 = 1e-5;
 
 /// Batch statistics seen in training mode: `(batch norm prefix, mean, variance)`, for the
@@ -61,13 +63,16 @@ impl ConvBn {
     }
 
     pub fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
         match mode {
-            Mode::Eval => y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift),
+            Mode::Eval => {
+                let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+                y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
+            }
             Mode::Train(updates) => {
-                let mean = y.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+                let y = conv2d_train(x, &self.weight, self.padding, self.stride)?;
+                let mean = channel_mean(&y)?;
                 let centred = y.broadcast_sub(&mean)?;
-                let var = centred.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+                let var = channel_mean(&centred.sqr()?)?;
                 let n = (y.elem_count() / y.dim(1)?) as f64;
                 updates.borrow_mut().push((
                     self.bn_name.clone(),
@@ -81,6 +86,14 @@ impl ConvBn {
             }
         }
     }
+}
+
+/// The mean of each channel of `x [n, c, h, w]`, shaped `[1, c, 1, 1]`: reduced over the
+/// contiguous `h · w` first (candle's strided reductions over dims 2 and 3 took 7% of a
+/// training step).
+fn channel_mean(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    x.reshape((n, c, h * w))?.mean_keepdim(2)?.mean_keepdim(0)?.reshape((1, c, 1, 1))
 }
 
 /// ResNet basic block: conv3x3(stride)-BN-ReLU-conv3x3-BN, plus shortcut, then ReLU.

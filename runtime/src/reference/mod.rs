@@ -6,6 +6,7 @@ mod attention;
 mod cnn;
 mod model;
 mod structured;
+mod train_conv;
 
 pub use attention::AttentionBlock;
 pub use cnn::{upsample, BasicBlock, BnUpdates, Cnn, ConvBn, Fpn, Mode};
