@@ -215,6 +215,10 @@ struct TrainArgs {
     /// schedule reached its floor).
     #[arg(long, default_value_t = 0)]
     restart_at: u64,
+    /// Steps over which the matcher's rate decays exponentially from its peak to 3e-5 after
+    /// the warm-up (default 30,000; a shorter decay anneals a warm restart within a session).
+    #[arg(long)]
+    decay: Option<u64>,
     /// Strength of the synthetic target warp: 1 = rotations to ±23°, relative scale
     /// 0.75-1.35; 2 = ±46°, 0.56-1.8 (nearer the evaluation's harder pairs).
     #[arg(long, default_value_t = 1.0)]
@@ -265,6 +269,9 @@ fn train(a: TrainArgs) -> Result<(), String> {
     }
     cfg.warp = a.warp;
     cfg.restart = a.restart_at;
+    if let Some(d) = a.decay {
+        cfg.decay = d;
+    }
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let ckpt = a.out.join(format!("{}.ckpt.safetensors", phase.as_str()));
     let photos = Photos::load_dir(&a.photos)?;
