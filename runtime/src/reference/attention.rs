@@ -1,7 +1,7 @@
 //! Structured multi-head attention blocks (input cross-attention, self-attention, output
 //! cross-attention).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 use sam_spec::Spec;
 
@@ -63,8 +63,8 @@ impl AttentionBlock {
         let q = split(self.q.forward(x)?)?;
         let k = split(self.k.forward(kv)?)?;
         let s = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
-        // Not softmax_last_dim: that fused op has no backward.
-        candle_nn::ops::softmax(&s, D::Minus1)
+        // Not candle's softmax_last_dim: that fused op has no backward.
+        super::softmax::softmax_last(&s)
     }
 
     /// Attention output before the residual: `o(Σ s·v)`, `[Nq, D]`.

@@ -5,6 +5,7 @@
 mod attention;
 mod cnn;
 mod model;
+mod softmax;
 mod structured;
 mod train_conv;
 

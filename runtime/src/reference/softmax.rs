@@ -1,0 +1,73 @@
+//! Softmax over the last dimension as one op with its own backward. Candle's fused
+//! `softmax_last_dim` has no backward (gradients silently stop), and its differentiable
+//! composite is five ops over the attention scores whose backward adds as many again, each
+//! with a zero-filled gradient to accumulate into: a fifth of a sam-tiny training step.
+//! Here the forward is one pass per row and the backward one more, `dx = y ⊙ (g − Σ g ⊙ y)`.
+
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+
+/// `softmax(x, -1)`, differentiable.
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(SoftmaxLast)
+}
+
+struct SoftmaxLast;
+
+impl CustomOp1 for SoftmaxLast {
+    fn name(&self) -> &'static str {
+        "softmax-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let Some((a, b)) = l.contiguous_offsets() else { bail!("softmax_last: non-contiguous input") };
+        let x = &s.as_slice::<f32>()?[a..b];
+        let n = l.shape().dims().last().copied().unwrap_or(1).max(1);
+        let mut y = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(n) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let start = y.len();
+            y.extend(row.iter().map(|&v| (v - max).exp()));
+            let inv = 1.0 / y[start..].iter().sum::<f32>();
+            y[start..].iter_mut().for_each(|v| *v *= inv);
+        }
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let n = y.dims().last().copied().unwrap_or(1).max(1);
+        let ys = y.detach().flatten_all()?.to_vec1::<f32>()?;
+        let mut dx = g.detach().flatten_all()?.to_vec1::<f32>()?;
+        for (yr, gr) in ys.chunks_exact(n).zip(dx.chunks_exact_mut(n)) {
+            let dot: f32 = yr.iter().zip(gr.iter()).map(|(a, b)| a * b).sum();
+            gr.iter_mut().zip(yr).for_each(|(gv, &yv)| *gv = yv * (*gv - dot));
+        }
+        Ok(Some(Tensor::from_vec(dx, y.shape(), y.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var, D};
+
+    /// Values and gradient against candle's differentiable composite, on rows of several
+    /// lengths, with large and masked (very negative) scores.
+    #[test]
+    fn softmax_last_matches_candles_composite() {
+        let dev = Device::Cpu;
+        for (i, dims) in [vec![3usize, 7], vec![2, 5, 33], vec![1, 1], vec![4, 300]].into_iter().enumerate() {
+            let mut t = (Tensor::randn(0f32, 4.0, dims.as_slice(), &dev).unwrap()).flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            t[0] = -1e9;
+            let x = Var::from_tensor(&Tensor::from_vec(t, dims.as_slice(), &dev).unwrap()).unwrap();
+            let ours = softmax_last(x.as_tensor()).unwrap();
+            let theirs = candle_nn::ops::softmax(x.as_tensor(), D::Minus1).unwrap();
+            let err = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err(&ours, &theirs) < 1e-6, "case {i}: values off by {}", err(&ours, &theirs));
+            let probe = Tensor::randn(0f32, 1.0, ours.shape(), &dev).unwrap();
+            let go = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let gt = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let (a, b) = (go.get(&x).unwrap(), gt.get(&x).unwrap());
+            assert!(err(a, b) < 1e-5, "case {i}: gradient off by {}", err(a, b));
+        }
+    }
+}
