@@ -109,3 +109,24 @@ fn wider_warps_still_give_valid_pairs() {
         }
     }
 }
+
+/// The loss's fused cross-entropy against candle's differentiable composite (log_softmax,
+/// gather, mean): value and gradient; a target outside the classes is an error.
+#[test]
+fn cross_entropy_matches_candles_composite() {
+    use candle_core::{Device, Tensor, Var, D};
+    let dev = Device::Cpu;
+    let mut v = Tensor::randn(0f32, 5.0, (6, 37), &dev).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v[3] = -1e9; // a masked score
+    let x = Var::from_tensor(&Tensor::from_vec(v, (6, 37), &dev).unwrap()).unwrap();
+    let target = [0u32, 36, 5, 5, 17, 3];
+    let ours = sam_runtime::train::cross_entropy(x.as_tensor(), &target).unwrap();
+    let idx = Tensor::from_slice(&target, (6, 1), &dev).unwrap();
+    let theirs = candle_nn::ops::log_softmax(x.as_tensor(), D::Minus1).unwrap().gather(&idx, 1).unwrap().mean_all().unwrap().neg().unwrap();
+    let (a, b) = (ours.to_scalar::<f32>().unwrap(), theirs.to_scalar::<f32>().unwrap());
+    assert!((a - b).abs() < 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+    let (go, gt) = (ours.backward().unwrap(), theirs.backward().unwrap());
+    let err = (go.get(&x).unwrap() - gt.get(&x).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(err < 1e-6, "gradient off by {err}");
+    assert!(sam_runtime::train::cross_entropy(x.as_tensor(), &[0, 1, 2, 3, 4, 37]).is_err());
+}

@@ -69,31 +69,26 @@ impl ConvBn {
                 y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
             }
             Mode::Train(updates) => {
+                // Channels in the middle of [n, c, h·w]: the reductions run over contiguous rows,
+                // and the normalisation is a multiply (a divide's backward squares its
+                // broadcast divisor at full size).
                 let y = conv2d_train(x, &self.weight, self.padding, self.stride)?;
-                let mean = channel_mean(&y)?;
+                let (n, c, h, w) = y.dims4()?;
+                let y = y.reshape((n, c, h * w))?;
+                let mean = y.mean_keepdim(2)?.mean_keepdim(0)?;
                 let centred = y.broadcast_sub(&mean)?;
-                let var = channel_mean(&centred.sqr()?)?;
-                let n = (y.elem_count() / y.dim(1)?) as f64;
+                let var = centred.sqr()?.mean_keepdim(2)?.mean_keepdim(0)?;
+                let count = (n * h * w) as f64;
                 updates.borrow_mut().push((
                     self.bn_name.clone(),
                     mean.flatten_all()?.detach(),
-                    (var.flatten_all()? * (n / (n - 1.0).max(1.0)))?.detach(),
+                    (var.flatten_all()? * (count / (count - 1.0).max(1.0)))?.detach(),
                 ));
-                centred
-                    .broadcast_div(&(var + BN_EPS)?.sqrt()?)?
-                    .broadcast_mul(&self.gamma)?
-                    .broadcast_add(&self.beta)
+                let scale = (self.gamma.reshape((1, c, 1))? * (var + BN_EPS)?.sqrt()?.recip()?)?;
+                centred.broadcast_mul(&scale)?.broadcast_add(&self.beta.reshape((1, c, 1))?)?.reshape((n, c, h, w))
             }
         }
     }
-}
-
-/// The mean of each channel of `x [n, c, h, w]`, shaped `[1, c, 1, 1]`: reduced over the
-/// contiguous `h · w` first (candle's strided reductions over dims 2 and 3 took 7% of a
-/// training step).
-fn channel_mean(x: &Tensor) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    x.reshape((n, c, h * w))?.mean_keepdim(2)?.mean_keepdim(0)?.reshape((1, c, 1, 1))
 }
 
 /// ResNet basic block: conv3x3(stride)-BN-ReLU-conv3x3-BN, plus shortcut, then ReLU.

@@ -15,7 +15,7 @@ pub mod synth;
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Result, Tensor, Var, D};
+use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use sam_spec::Spec;
 
@@ -306,11 +306,53 @@ impl Trainer {
     }
 }
 
-/// Mean cross-entropy of `logits [n × classes]` at `target` (one class per row), in the
-/// differentiable composite form (candle's fused softmax has no backward).
+/// Mean cross-entropy of `logits [n × classes]` at `target` (one class per row), one op with
+/// its own backward (`(softmax − onehot) / n`): candle's fused softmax has no backward, and
+/// its differentiable `log_softmax` is six ops over the maps.
 pub fn cross_entropy(logits: &Tensor, target: &[u32]) -> Result<Tensor> {
-    let n = target.len();
-    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    let idx = Tensor::from_slice(target, (n, 1), logits.device())?;
-    logp.gather(&idx, 1)?.mean_all()?.neg()
+    let (n, classes) = logits.dims2()?;
+    if target.len() != n || target.iter().any(|&t| t as usize >= classes) {
+        candle_core::bail!("cross_entropy: {} targets in 0..{classes} for {n} rows", target.len());
+    }
+    logits.contiguous()?.apply_op1(CrossEntropy { target: target.to_vec() })?.mean_all()
+}
+
+/// Per-row `logsumexp(x) − x[target]`.
+struct CrossEntropy {
+    target: Vec<u32>,
+}
+
+impl candle_core::CustomOp1 for CrossEntropy {
+    fn name(&self) -> &'static str {
+        "cross-entropy"
+    }
+
+    fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("cross_entropy: non-contiguous logits") };
+        let (n, classes) = l.shape().dims2()?;
+        let x = &s.as_slice::<f32>()?[a..b];
+        let loss = x
+            .chunks_exact(classes)
+            .zip(&self.target)
+            .map(|(row, &t)| {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                max + row.iter().map(|&v| (v - max).exp()).sum::<f32>().ln() - row[t as usize]
+            })
+            .collect();
+        Ok((candle_core::CpuStorage::F32(loss), candle_core::Shape::from(n)))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (_, classes) = x.dims2()?;
+        let g = grad.detach().to_vec1::<f32>()?;
+        let mut dx = x.detach().flatten_all()?.to_vec1::<f32>()?;
+        for ((row, &t), gr) in dx.chunks_exact_mut(classes).zip(&self.target).zip(&g) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            row.iter_mut().for_each(|v| *v = (*v - max).exp());
+            let scale = gr / row.iter().sum::<f32>();
+            row.iter_mut().for_each(|v| *v *= scale);
+            row[t as usize] -= gr;
+        }
+        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+    }
 }
