@@ -1,6 +1,9 @@
 //! The candle reference graph of a spec: the oracle for the generated engine and the model
 //! that training differentiates. Built from a `VarBuilder` whose names are the weight
-//! schema's (`vb.pp("latent").pp("self").pp(3)`).
+//! schema's (`vb.pp("latent").pp("self").pp(3)`). Two ops are ours, each tested against
+//! candle's own: the attention's softmax (`softmax`) and, in training mode, the CNNs'
+//! convolutions (`train_conv`), both with hand-written backward passes where candle's were
+//! most of a training step.
 
 mod attention;
 mod cnn;
