@@ -50,8 +50,9 @@ impl ConvBn {
             weight,
             scale: scale.reshape(c)?,
             shift: shift.reshape(c)?,
-            gamma: gamma.reshape(c)?,
-            beta: beta.reshape(c)?,
+            // [1, c, 1]: training normalises [n, c, h·w].
+            gamma: gamma.reshape((1, cout, 1))?,
+            beta: beta.reshape((1, cout, 1))?,
             bn_name: bn.prefix(),
             stride,
             padding: k / 2,
@@ -84,8 +85,8 @@ impl ConvBn {
                     mean.flatten_all()?.detach(),
                     (var.flatten_all()? * (count / (count - 1.0).max(1.0)))?.detach(),
                 ));
-                let scale = (self.gamma.reshape((1, c, 1))? * (var + BN_EPS)?.sqrt()?.recip()?)?;
-                centred.broadcast_mul(&scale)?.broadcast_add(&self.beta.reshape((1, c, 1))?)?.reshape((n, c, h, w))
+                let scale = (&self.gamma * (var + BN_EPS)?.sqrt()?.recip()?)?;
+                centred.broadcast_mul(&scale)?.broadcast_add(&self.beta)?.reshape((n, c, h, w))
             }
         }
     }

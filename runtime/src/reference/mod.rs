@@ -8,7 +8,7 @@
 mod attention;
 mod cnn;
 mod model;
-mod softmax;
+pub(crate) mod softmax;
 mod structured;
 mod train_conv;
 

@@ -13,6 +13,24 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 
 struct SoftmaxLast;
 
+fn row_max(row: &[f32]) -> f32 {
+    row.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// One row's softmax, in place: the exponentials shifted by the row's maximum, over their sum.
+pub(crate) fn softmax_row(row: &mut [f32]) {
+    let max = row_max(row);
+    row.iter_mut().for_each(|v| *v = (*v - max).exp());
+    let inv = 1.0 / row.iter().sum::<f32>();
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
+/// `log Σ exp(row)`, shifted by the row's maximum.
+pub(crate) fn logsumexp(row: &[f32]) -> f32 {
+    let max = row_max(row);
+    max + row.iter().map(|&v| (v - max).exp()).sum::<f32>().ln()
+}
+
 impl CustomOp1 for SoftmaxLast {
     fn name(&self) -> &'static str {
         "softmax-last"
@@ -22,14 +40,8 @@ impl CustomOp1 for SoftmaxLast {
         let Some((a, b)) = l.contiguous_offsets() else { bail!("softmax_last: non-contiguous input") };
         let x = &s.as_slice::<f32>()?[a..b];
         let n = l.shape().dims().last().copied().unwrap_or(1).max(1);
-        let mut y = Vec::with_capacity(x.len());
-        for row in x.chunks_exact(n) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let start = y.len();
-            y.extend(row.iter().map(|&v| (v - max).exp()));
-            let inv = 1.0 / y[start..].iter().sum::<f32>();
-            y[start..].iter_mut().for_each(|v| *v *= inv);
-        }
+        let mut y = x.to_vec();
+        y.chunks_exact_mut(n).for_each(softmax_row);
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 

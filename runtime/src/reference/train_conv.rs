@@ -91,17 +91,13 @@ impl Geometry {
     }
 }
 
-fn dims4(l: &Layout) -> Result<(usize, usize, usize, usize)> {
-    l.shape().dims4()
-}
-
 impl CustomOp2 for ConvTrain {
     fn name(&self) -> &'static str {
         "conv2d-train"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let ((n, c, h, w), (co, ci, k, k2)) = (dims4(l1)?, dims4(l2)?);
+        let ((n, c, h, w), (co, ci, k, k2)) = (l1.shape().dims4()?, l2.shape().dims4()?);
         if ci != c || k != k2 {
             bail!("conv2d_train: kernel {:?} for an input of {c} channels", l2.shape());
         }

@@ -19,7 +19,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use sam_spec::Spec;
 
-use crate::reference::{BnUpdates, Mode, Sam};
+use crate::reference::{softmax, BnUpdates, Mode, Sam};
 use crate::weights::{self, Weights};
 use adam::Adam;
 use synth::{make_pair, Pair, Photos};
@@ -334,10 +334,7 @@ impl candle_core::CustomOp1 for CrossEntropy {
         let loss = x
             .chunks_exact(classes)
             .zip(&self.target)
-            .map(|(row, &t)| {
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                max + row.iter().map(|&v| (v - max).exp()).sum::<f32>().ln() - row[t as usize]
-            })
+            .map(|(row, &t)| softmax::logsumexp(row) - row[t as usize])
             .collect();
         Ok((candle_core::CpuStorage::F32(loss), candle_core::Shape::from(n)))
     }
@@ -346,11 +343,9 @@ impl candle_core::CustomOp1 for CrossEntropy {
         let (_, classes) = x.dims2()?;
         let g = grad.detach().to_vec1::<f32>()?;
         let mut dx = x.detach().flatten_all()?.to_vec1::<f32>()?;
-        for ((row, &t), gr) in dx.chunks_exact_mut(classes).zip(&self.target).zip(&g) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            row.iter_mut().for_each(|v| *v = (*v - max).exp());
-            let scale = gr / row.iter().sum::<f32>();
-            row.iter_mut().for_each(|v| *v *= scale);
+        for ((row, &t), &gr) in dx.chunks_exact_mut(classes).zip(&self.target).zip(&g) {
+            softmax::softmax_row(row);
+            row.iter_mut().for_each(|v| *v *= gr);
             row[t as usize] -= gr;
         }
         Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
