@@ -7,7 +7,7 @@ mod common;
 
 use image::{Rgb, RgbImage};
 use sam_runtime::reference::BnUpdates;
-use sam_runtime::train::synth::Photos;
+use sam_runtime::train::synth::{self, Photos};
 use sam_runtime::train::{Config, Phase, Trainer};
 use sam_runtime::weights::SplitMix;
 
@@ -48,6 +48,30 @@ fn one_step_lowers_the_loss_on_a_fixed_pair() {
         let after = tr.loss(&pair, &BnUpdates::default()).unwrap().to_scalar::<f32>().unwrap();
         assert!(after < before, "{phase:?}: loss {before} -> {after}");
     }
+}
+
+#[test]
+fn query_batches_share_the_encodings_and_average_the_loss() {
+    // Two batches of a pair's queries give the query-weighted mean of each batch's loss
+    // computed on its own.
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    let mut cfg = config(Phase::Match);
+    cfg.query_batches = 2;
+    let two = Trainer::new(&spec, cfg.clone(), None).unwrap();
+    let pair = two.pair(&photos, 0);
+    assert!(pair.queries.len() > cfg.queries, "{} queries", pair.queries.len());
+    let both = two.loss(&pair, &BnUpdates::default()).unwrap().to_scalar::<f32>().unwrap();
+    cfg.query_batches = 1;
+    let one = Trainer::new(&spec, cfg.clone(), None).unwrap();
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (q, t) in pair.queries.chunks(cfg.queries).zip(pair.truth.chunks(cfg.queries)) {
+        let part = synth::Pair { queries: q.to_vec(), truth: t.to_vec(), ..pair.clone() };
+        sum += one.loss(&part, &BnUpdates::default()).unwrap().to_scalar::<f32>().unwrap() as f64 * q.len() as f64;
+        n += q.len();
+    }
+    let mean = (sum / n as f64) as f32;
+    assert!((both - mean).abs() <= 2e-6 * mean.abs(), "{both} against {mean}");
 }
 
 #[test]

@@ -223,6 +223,10 @@ struct TrainArgs {
     /// 0.75-1.35; 2 = ±46°, 0.56-1.8 (nearer the evaluation's harder pairs).
     #[arg(long, default_value_t = 1.0)]
     warp: f64,
+    /// Batches of the spec's L queries per pair in the match phase, sharing the pair's CNN
+    /// encodings (a larger batch for less than its price).
+    #[arg(long, default_value_t = 1)]
+    query_batches: usize,
     #[arg(long, default_value_t = 200)]
     checkpoint_every: u64,
 }
@@ -261,6 +265,10 @@ fn train(a: TrainArgs) -> Result<(), String> {
         return Err(format!("--size sides must be multiples of {div}"));
     }
     cfg.queries = spec.latent.queries;
+    if !(1..=16).contains(&a.query_batches) {
+        return Err(format!("--query-batches must be 1 to 16, not {}", a.query_batches));
+    }
+    cfg.query_batches = a.query_batches;
     if let Some(lr) = a.lr {
         cfg.lr = lr;
     }

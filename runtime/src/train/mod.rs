@@ -61,7 +61,11 @@ pub struct Config {
     pub seed: u64,
     pub width: usize,
     pub height: usize,
+    /// Queries per batch (the spec's L).
     pub queries: usize,
+    /// Batches of `queries` per pair in the matcher phase: they share the pair's CNN
+    /// encodings, so more supervision costs only the latent stack again.
+    pub query_batches: usize,
     /// Peak learning rate (constant in the refinement phase).
     pub lr: f64,
     pub warmup: u64,
@@ -83,6 +87,7 @@ impl Config {
             width: 160,
             height: 128,
             queries: 256,
+            query_batches: 1,
             lr: if phase == Phase::Refine { 1e-3 } else { 3e-4 },
             warmup: 500,
             decay: 30_000,
@@ -152,7 +157,11 @@ impl Trainer {
     /// The pair of a step: a pure function of the seed and the step.
     pub fn pair(&self, photos: &Photos, step: u64) -> Pair {
         let seed = self.cfg.seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x5a5a;
-        make_pair(&self.spec, photos, self.cfg.width, self.cfg.height, self.cfg.queries, self.cfg.warp, seed)
+        let n = match self.cfg.phase {
+            Phase::Match => self.cfg.queries * self.cfg.query_batches.max(1),
+            Phase::Refine => self.cfg.queries,
+        };
+        make_pair(&self.spec, photos, self.cfg.width, self.cfg.height, n, self.cfg.warp, seed)
     }
 
     /// The loss of one pair; BatchNorm statistics of the pass go to `bn`.
@@ -166,14 +175,20 @@ impl Trainer {
             Phase::Match => {
                 let es = self.sam.encode_mode(&src, Mode::Train(bn), false)?;
                 let et = self.sam.encode_mode(&tgt, Mode::Train(bn), false)?;
-                let out = self.sam.match_batch(&es, &et, &pair.queries, None)?;
+                // The pair's queries are drawn at random, so consecutive chunks are the
+                // shuffled batches inference runs.
+                let maps = pair
+                    .queries
+                    .chunks(self.cfg.queries.max(1))
+                    .map(|q| Ok(self.sam.match_batch(&es, &et, q, None)?.maps))
+                    .collect::<Result<Vec<_>>>()?;
                 let gw = w / sam_spec::TOKEN_STRIDE;
                 let cells: Vec<u32> = pair
                     .truth
                     .iter()
                     .map(|&[u, v]| ((v as usize / sam_spec::TOKEN_STRIDE) * gw + u as usize / sam_spec::TOKEN_STRIDE) as u32)
                     .collect();
-                cross_entropy(&out.maps, &cells)
+                cross_entropy(&Tensor::cat(&maps, 0)?, &cells)
             }
             Phase::Refine => {
                 let r = self.sam.refiner().ok_or_else(|| candle_core::Error::Msg("the spec has no refinement".into()))?;
