@@ -6,6 +6,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use sam_spec::{Cnn as CnnSpec, Stage, Upsample};
 
+use super::train_bn::batch_norm_train;
 use super::train_conv::conv2d_train;
 
 const BN_EPS: f64 = 1e-5;
@@ -64,29 +65,34 @@ impl ConvBn {
     }
 
     pub fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        self.forward_relu(x, mode, false)
+    }
+
+    /// Convolution, BatchNorm, then a ReLU if `relu` (fused with the norm in training).
+    pub fn forward_relu(&self, x: &Tensor, mode: Mode, relu: bool) -> Result<Tensor> {
         match mode {
             Mode::Eval => {
                 let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-                y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
+                let y = y.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)?;
+                if relu {
+                    y.relu()
+                } else {
+                    Ok(y)
+                }
             }
             Mode::Train(updates) => {
-                // Channels in the middle of [n, c, h·w]: the reductions run over contiguous rows,
-                // and the normalisation is a multiply (a divide's backward squares its
-                // broadcast divisor at full size).
                 let y = conv2d_train(x, &self.weight, self.padding, self.stride)?;
-                let (n, c, h, w) = y.dims4()?;
-                let y = y.reshape((n, c, h * w))?;
-                let mean = y.mean_keepdim(2)?.mean_keepdim(0)?;
-                let centred = y.broadcast_sub(&mean)?;
-                let var = centred.sqr()?.mean_keepdim(2)?.mean_keepdim(0)?;
-                let count = (n * h * w) as f64;
+                let (n, _, h, w) = y.dims4()?;
+                let (out, mean, var) = batch_norm_train(&y, &self.gamma, &self.beta, BN_EPS as f32, relu)?;
+                let count = (n * h * w) as f32;
+                let unbiased: Vec<f32> = var.iter().map(|v| v * (count / (count - 1.0).max(1.0))).collect();
+                let c = mean.len();
                 updates.borrow_mut().push((
                     self.bn_name.clone(),
-                    mean.flatten_all()?.detach(),
-                    (var.flatten_all()? * (count / (count - 1.0).max(1.0)))?.detach(),
+                    Tensor::from_vec(mean, c, x.device())?,
+                    Tensor::from_vec(unbiased, c, x.device())?,
                 ));
-                let scale = (&self.gamma * (var + BN_EPS)?.sqrt()?.recip()?)?;
-                centred.broadcast_mul(&scale)?.broadcast_add(&self.beta)?.reshape((n, c, h, w))
+                Ok(out)
             }
         }
     }
@@ -114,7 +120,7 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let y = self.conv1.forward_mode(x, mode)?.relu()?;
+        let y = self.conv1.forward_relu(x, mode, true)?;
         let y = self.conv2.forward_mode(&y, mode)?;
         let short = match &self.downsample {
             Some(d) => d.forward_mode(x, mode)?,
@@ -183,12 +189,7 @@ impl Cnn {
         for layer in &self.layers {
             x = match layer {
                 Layer::Conv { conv, relu } => {
-                    let y = conv.forward_mode(&x, mode)?;
-                    if *relu {
-                        y.relu()?
-                    } else {
-                        y
-                    }
+                    conv.forward_relu(&x, mode, *relu)?
                 }
                 Layer::Residual(blocks) => {
                     let mut y = x;
