@@ -27,6 +27,15 @@ use candle_nn::VarBuilder;
 
 use crate::weights::Weights;
 
+/// Run `f` on a tensor's f32 data without copying it (the custom ops' backward passes).
+pub(crate) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(s) = &*st else { candle_core::bail!("CPU tensors only") };
+    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("non-contiguous tensor") };
+    Ok(f(&s.as_slice::<f32>()?[a..b])?)
+}
+
 /// Checked weights as candle tensors.
 pub fn tensors(weights: &Weights, device: &Device) -> Result<HashMap<String, Tensor>> {
     weights

@@ -47,12 +47,16 @@ impl CustomOp1 for SoftmaxLast {
 
     fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
         let n = y.dims().last().copied().unwrap_or(1).max(1);
-        let ys = y.detach().flatten_all()?.to_vec1::<f32>()?;
-        let mut dx = g.detach().flatten_all()?.to_vec1::<f32>()?;
-        for (yr, gr) in ys.chunks_exact(n).zip(dx.chunks_exact_mut(n)) {
-            let dot: f32 = yr.iter().zip(gr.iter()).map(|(a, b)| a * b).sum();
-            gr.iter_mut().zip(yr).for_each(|(gv, &yv)| *gv = yv * (*gv - dot));
-        }
+        let dx = super::with_data(&y.detach(), |ys| {
+            super::with_data(&g.detach(), |gs| {
+                let mut dx = vec![0f32; ys.len()];
+                for ((yr, gr), dr) in ys.chunks_exact(n).zip(gs.chunks_exact(n)).zip(dx.chunks_exact_mut(n)) {
+                    let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
+                    dr.iter_mut().zip(yr.iter().zip(gr)).for_each(|(d, (&yv, &gv))| *d = yv * (gv - dot));
+                }
+                Ok(dx)
+            })
+        })?;
         Ok(Some(Tensor::from_vec(dx, y.shape(), y.device())?))
     }
 }

@@ -6,7 +6,9 @@
 //! `g · x̂`, then the input gradient), with
 //! `dx = γ / σ · (g − mean(g) − x̂ · mean(g · x̂))` per channel.
 
-use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::with_data;
 use std::sync::{Arc, Mutex};
 
 /// `y [n, c, h, w]` normalised per channel with the batch's mean and biased variance, scaled
@@ -41,14 +43,6 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else { bail!("batch_norm_train: f32 only") };
     let Some((a, b)) = l.contiguous_offsets() else { bail!("batch_norm_train: non-contiguous input") };
     Ok(&v[a..b])
-}
-
-/// Run `f` on a contiguous f32 tensor's data without copying it.
-fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let t = t.contiguous()?;
-    let (st, l) = t.storage_and_layout();
-    let Storage::Cpu(s) = &*st else { bail!("batch_norm_train: CPU only") };
-    f(slice(s, l)?)
 }
 
 /// Per-channel mean and biased variance (two passes, f64 sums) of `x [n, c, hw]`.

@@ -67,17 +67,19 @@ impl Geometry {
         }
     }
     fn im2col(&self, x: &[f32]) -> Vec<f32> {
-        let mut col = vec![0f32; self.rows() * self.pixels()];
+        // The runs come in increasing order, so `col` is written once, front to back: zeros
+        // only for the padding between runs (a zero-filled buffer cost a second pass).
+        let mut col = Vec::with_capacity(self.rows() * self.pixels());
         let s = self.s;
         self.for_each_run(|co, xo, n| {
+            col.resize(co, 0.0);
             if s == 1 {
-                col[co..co + n].copy_from_slice(&x[xo..xo + n]);
+                col.extend_from_slice(&x[xo..xo + n]);
             } else {
-                for (i, v) in col[co..co + n].iter_mut().enumerate() {
-                    *v = x[xo + i * s];
-                }
+                col.extend((0..n).map(|i| x[xo + i * s]));
             }
         });
+        col.resize(self.rows() * self.pixels(), 0.0);
         col
     }
     /// The adjoint of `im2col`: adds every entry of `col` into the pixel it was read from.
@@ -111,7 +113,10 @@ impl CustomOp2 for ConvTrain {
         let mut out = Vec::with_capacity(n * co * g.pixels());
         for b in 0..n {
             let col = Tensor::from_vec(g.im2col(&x[b * c * h * w..(b + 1) * c * h * w]), (g.rows(), g.pixels()), &dev)?;
-            out.extend(wm.matmul(&col)?.flatten_all()?.to_vec1::<f32>()?);
+            super::with_data(&wm.matmul(&col)?, |y| {
+                out.extend_from_slice(y);
+                Ok(())
+            })?;
         }
         Ok((CpuStorage::F32(out), Shape::from((n, co, g.ho, g.wo))))
     }
@@ -119,22 +124,25 @@ impl CustomOp2 for ConvTrain {
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let ((n, c, h, wd), (co, _, k, _)) = (x.dims4()?, w.dims4()?);
         let g = Geometry::new(c, h, wd, k, self.padding, self.stride)?;
-        let xs = x.detach().flatten_all()?.to_vec1::<f32>()?;
         let wm = w.detach().reshape((co, g.rows()))?;
         let grad = grad.detach().contiguous()?;
         let mut gw: Option<Tensor> = None;
         let mut gx = x.track_op().then(|| vec![0f32; n * c * h * wd]);
+        let plane = c * h * wd;
         for b in 0..n {
             let gb = grad.get(b)?.reshape((co, g.pixels()))?;
-            let col = Tensor::from_vec(g.im2col(&xs[b * c * h * wd..(b + 1) * c * h * wd]), (g.rows(), g.pixels()), x.device())?;
+            let col = super::with_data(&x.detach(), |xs| Ok(g.im2col(&xs[b * plane..(b + 1) * plane])))?;
+            let col = Tensor::from_vec(col, (g.rows(), g.pixels()), x.device())?;
             let gwb = gb.matmul(&col.t()?)?;
             gw = Some(match gw {
                 Some(a) => (a + gwb)?,
                 None => gwb,
             });
             if let Some(gx) = gx.as_mut() {
-                let gcol = wm.t()?.matmul(&gb)?.flatten_all()?.to_vec1::<f32>()?;
-                g.col2im(&gcol, &mut gx[b * c * h * wd..(b + 1) * c * h * wd]);
+                super::with_data(&wm.t()?.matmul(&gb)?, |gcol| {
+                    g.col2im(gcol, &mut gx[b * plane..(b + 1) * plane]);
+                    Ok(())
+                })?;
             }
         }
         let gx = gx.map(|v| Tensor::from_vec(v, (n, c, h, wd), x.device())).transpose()?;
