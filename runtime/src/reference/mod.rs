@@ -33,7 +33,7 @@ pub(crate) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> R
     let (st, l) = t.storage_and_layout();
     let candle_core::Storage::Cpu(s) = &*st else { candle_core::bail!("CPU tensors only") };
     let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("non-contiguous tensor") };
-    Ok(f(&s.as_slice::<f32>()?[a..b])?)
+    f(&s.as_slice::<f32>()?[a..b])
 }
 
 /// Checked weights as candle tensors.
