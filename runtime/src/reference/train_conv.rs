@@ -7,15 +7,19 @@
 //! (the image).
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use std::sync::Mutex;
 
 /// `x.conv2d(w, padding, stride, 1, 1)` for `x [n, c, h, w]`, `w [cout, c, k, k]`.
 pub fn conv2d_train(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&w.contiguous()?, ConvTrain { padding, stride })
+    x.contiguous()?.apply_op2(&w.contiguous()?, ConvTrain { padding, stride, cols: Mutex::new(Vec::new()) })
 }
 
 struct ConvTrain {
     padding: usize,
     stride: usize,
+    /// The forward's im2col per image, kept for the weight gradient (the backward built
+    /// them again: 4% of a matcher step).
+    cols: Mutex<Vec<Tensor>>,
 }
 
 /// One image's convolution geometry.
@@ -113,6 +117,9 @@ impl CustomOp2 for ConvTrain {
         let mut out = Vec::with_capacity(n * co * g.pixels());
         for b in 0..n {
             let col = Tensor::from_vec(g.im2col(&x[b * c * h * w..(b + 1) * c * h * w]), (g.rows(), g.pixels()), &dev)?;
+            if let Ok(mut cols) = self.cols.lock() {
+                cols.push(col.clone());
+            }
             super::with_data(&wm.matmul(&col)?, |y| {
                 out.extend_from_slice(y);
                 Ok(())
@@ -129,10 +136,16 @@ impl CustomOp2 for ConvTrain {
         let mut gw: Option<Tensor> = None;
         let mut gx = x.track_op().then(|| vec![0f32; n * c * h * wd]);
         let plane = c * h * wd;
+        let cached = self.cols.lock().map(|mut c| std::mem::take(&mut *c)).unwrap_or_default();
         for b in 0..n {
             let gb = grad.get(b)?.reshape((co, g.pixels()))?;
-            let col = super::with_data(&x.detach(), |xs| Ok(g.im2col(&xs[b * plane..(b + 1) * plane])))?;
-            let col = Tensor::from_vec(col, (g.rows(), g.pixels()), x.device())?;
+            let col = match cached.get(b) {
+                Some(col) if cached.len() == n => col.clone(),
+                _ => {
+                    let col = super::with_data(&x.detach(), |xs| Ok(g.im2col(&xs[b * plane..(b + 1) * plane])))?;
+                    Tensor::from_vec(col, (g.rows(), g.pixels()), x.device())?
+                }
+            };
             let gwb = gb.matmul(&col.t()?)?;
             gw = Some(match gw {
                 Some(a) => (a + gwb)?,
