@@ -62,9 +62,8 @@ impl AttentionBlock {
         };
         let q = split(self.q.forward(x)?)?;
         let k = split(self.k.forward(kv)?)?;
-        let s = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
         // Not candle's softmax_last_dim: that fused op has no backward.
-        super::softmax::softmax_last(&s)
+        super::softmax::softmax_last(&q.matmul(&k.t()?)?, (1.0 / (dh as f64).sqrt()) as f32)
     }
 
     /// Attention output before the residual: `o(Σ s·v)`, `[Nq, D]`.

@@ -2,16 +2,21 @@
 //! `softmax_last_dim` has no backward (gradients silently stop), and its differentiable
 //! composite is five ops over the attention scores whose backward adds as many again, each
 //! with a zero-filled gradient to accumulate into: a fifth of a sam-tiny training step.
-//! Here the forward is one pass per row and the backward one more, `dx = y ⊙ (g − Σ g ⊙ y)`.
+//! Here the forward is one pass per row and the backward one more,
+//! `dx = scale · y ⊙ (g − Σ g ⊙ y)`.
 
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-/// `softmax(x, -1)`, differentiable.
-pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(SoftmaxLast)
+/// `softmax(x · scale, -1)`, differentiable. The scale is applied inside the op (the same
+/// f32 product as a separate multiply, so the same bits) so that the scores are not a full
+/// tensor more, forward and backward.
+pub fn softmax_last(x: &Tensor, scale: f32) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(SoftmaxLast { scale })
 }
 
-struct SoftmaxLast;
+struct SoftmaxLast {
+    scale: f32,
+}
 
 fn row_max(row: &[f32]) -> f32 {
     row.iter().copied().fold(f32::NEG_INFINITY, f32::max)
@@ -40,7 +45,7 @@ impl CustomOp1 for SoftmaxLast {
         let Some((a, b)) = l.contiguous_offsets() else { bail!("softmax_last: non-contiguous input") };
         let x = &s.as_slice::<f32>()?[a..b];
         let n = l.shape().dims().last().copied().unwrap_or(1).max(1);
-        let mut y = x.to_vec();
+        let mut y: Vec<f32> = x.iter().map(|&v| v * self.scale).collect();
         y.chunks_exact_mut(n).for_each(softmax_row);
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
@@ -52,7 +57,7 @@ impl CustomOp1 for SoftmaxLast {
                 let mut dx = vec![0f32; ys.len()];
                 for ((yr, gr), dr) in ys.chunks_exact(n).zip(gs.chunks_exact(n)).zip(dx.chunks_exact_mut(n)) {
                     let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
-                    dr.iter_mut().zip(yr.iter().zip(gr)).for_each(|(d, (&yv, &gv))| *d = yv * (gv - dot));
+                    dr.iter_mut().zip(yr.iter().zip(gr)).for_each(|(d, (&yv, &gv))| *d = self.scale * yv * (gv - dot));
                 }
                 Ok(dx)
             })
@@ -66,8 +71,9 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var, D};
 
-    /// Values and gradient against candle's differentiable composite, on rows of several
-    /// lengths, with large and masked (very negative) scores.
+    /// Values and gradient against candle's differentiable composite (a multiply, then its
+    /// softmax), on rows of several lengths and scales, with large and masked (very
+    /// negative) scores.
     #[test]
     fn softmax_last_matches_candles_composite() {
         let dev = Device::Cpu;
@@ -75,8 +81,9 @@ mod tests {
             let mut t = (Tensor::randn(0f32, 4.0, dims.as_slice(), &dev).unwrap()).flatten_all().unwrap().to_vec1::<f32>().unwrap();
             t[0] = -1e9;
             let x = Var::from_tensor(&Tensor::from_vec(t, dims.as_slice(), &dev).unwrap()).unwrap();
-            let ours = softmax_last(x.as_tensor()).unwrap();
-            let theirs = candle_nn::ops::softmax(x.as_tensor(), D::Minus1).unwrap();
+            let scale = [1.0f32, 0.17, 2.5, 0.35][i];
+            let ours = softmax_last(x.as_tensor(), scale).unwrap();
+            let theirs = candle_nn::ops::softmax(&(x.as_tensor() * scale as f64).unwrap(), D::Minus1).unwrap();
             let err = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(err(&ours, &theirs) < 1e-6, "case {i}: values off by {}", err(&ours, &theirs));
             let probe = Tensor::randn(0f32, 1.0, ours.shape(), &dev).unwrap();
