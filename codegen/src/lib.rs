@@ -7,6 +7,12 @@
 //! One emitter per node kind (`attention`, `conv`, `linear`, `module`, `registry`), each rendering a template
 //! from `templates/` and each with a golden test.
 //!
+//! The LayerNorm and GELU stay the engine's elementwise kernels (`runtime/src/kernels/
+//! elementwise.rs`), fused into the attention block's tail per block of rows: a LayerNorm with
+//! its width fixed at compile time (D/2 = 64 for sam-tiny) measured slower than the dynamic
+//! one, 42-43 against 30-32 ns per row in three alternating rounds (AVX2, AMD EPYC Zen 3,
+//! session 13; the emitter was not kept).
+//!
 //! ```text
 //! cargo run -p sam-codegen -- --spec model-spec/specs/sam.toml --dtype f32 --out /tmp/gen
 //! ```
