@@ -27,13 +27,19 @@ use candle_nn::VarBuilder;
 
 use crate::weights::Weights;
 
+/// The f32 data a custom op's `cpu_fwd` receives, which must be contiguous (`op` names the
+/// op in the error).
+pub(crate) fn cpu_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, op: &str) -> Result<&'a [f32]> {
+    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("{op}: non-contiguous input") };
+    Ok(&s.as_slice::<f32>()?[a..b])
+}
+
 /// Run `f` on a tensor's f32 data without copying it (the custom ops' backward passes).
 pub(crate) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     let candle_core::Storage::Cpu(s) = &*st else { candle_core::bail!("CPU tensors only") };
-    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("non-contiguous tensor") };
-    f(&s.as_slice::<f32>()?[a..b])
+    f(cpu_f32(s, l, "with_data")?)
 }
 
 /// Checked weights as candle tensors.

@@ -5,7 +5,7 @@
 //! Here the forward is one pass per row and the backward one more,
 //! `dx = scale · y ⊙ (g − Σ g ⊙ y)`.
 
-use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 /// `softmax(x · scale, -1)`, differentiable. The scale is applied inside the op (the same
 /// f32 product as a separate multiply, so the same bits) so that the scores are not a full
@@ -42,8 +42,7 @@ impl CustomOp1 for SoftmaxLast {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let Some((a, b)) = l.contiguous_offsets() else { bail!("softmax_last: non-contiguous input") };
-        let x = &s.as_slice::<f32>()?[a..b];
+        let x = super::cpu_f32(s, l, "softmax_last")?;
         let n = l.shape().dims().last().copied().unwrap_or(1).max(1);
         let mut y: Vec<f32> = x.iter().map(|&v| v * self.scale).collect();
         y.chunks_exact_mut(n).for_each(softmax_row);

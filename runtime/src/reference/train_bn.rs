@@ -8,7 +8,7 @@
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::with_data;
+use super::{cpu_f32, with_data};
 use std::sync::{Arc, Mutex};
 
 /// `y [n, c, h, w]` normalised per channel with the batch's mean and biased variance, scaled
@@ -38,13 +38,6 @@ struct BnTrain {
     stats: Arc<Mutex<Stats>>,
 }
 
-/// The contiguous f32 data of a CPU storage.
-fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else { bail!("batch_norm_train: f32 only") };
-    let Some((a, b)) = l.contiguous_offsets() else { bail!("batch_norm_train: non-contiguous input") };
-    Ok(&v[a..b])
-}
-
 /// Per-channel mean and biased variance (two passes, f64 sums) of `x [n, c, hw]`.
 fn moments(x: &[f32], n: usize, c: usize, hw: usize) -> (Vec<f32>, Vec<f32>) {
     let count = (n * hw) as f64;
@@ -67,7 +60,8 @@ impl CustomOp3 for BnTrain {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = l1.shape().dims4()?;
-        let (x, gamma, beta) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
+        let f = |s, l| cpu_f32(s, l, "batch_norm_train");
+        let (x, gamma, beta) = (f(s1, l1)?, f(s2, l2)?, f(s3, l3)?);
         let hw = h * w;
         let (mean, var) = moments(x, n, c, hw);
         let mut out = vec![0f32; x.len()];

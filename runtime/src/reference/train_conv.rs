@@ -107,10 +107,7 @@ impl CustomOp2 for ConvTrain {
         if ci != c || k != k2 {
             bail!("conv2d_train: kernel {:?} for an input of {c} channels", l2.shape());
         }
-        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            bail!("conv2d_train: non-contiguous operand");
-        };
-        let (x, wt) = (&s1.as_slice::<f32>()?[x0..x1], &s2.as_slice::<f32>()?[w0..w1]);
+        let (x, wt) = (super::cpu_f32(s1, l1, "conv2d_train")?, super::cpu_f32(s2, l2, "conv2d_train")?);
         let g = Geometry::new(c, h, w, k, self.padding, self.stride)?;
         let dev = candle_core::Device::Cpu;
         let wm = Tensor::from_slice(wt, (co, g.rows()), &dev)?;

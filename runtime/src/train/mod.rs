@@ -343,9 +343,8 @@ impl candle_core::CustomOp1 for CrossEntropy {
     }
 
     fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("cross_entropy: non-contiguous logits") };
         let (n, classes) = l.shape().dims2()?;
-        let x = &s.as_slice::<f32>()?[a..b];
+        let x = crate::reference::cpu_f32(s, l, "cross_entropy")?;
         let loss = x
             .chunks_exact(classes)
             .zip(&self.target)
