@@ -5,6 +5,8 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 use sam_spec::{Activation, Mask, NormKind, BLOCK_NAMES};
 
+use super::layer_norm::layer_norm_groups;
+
 /// `y = x Wᵀ + b` over (visual, positional) halves, computing only the blocks the mask
 /// keeps: output block `o` is `Σ_i x_i W_oiᵀ` over the kept input blocks `i`.
 #[derive(Debug, Clone)]
@@ -51,10 +53,10 @@ impl StructuredLinear {
 }
 
 /// LayerNorm, either over each half on its own (split) or over the whole token.
-/// Uses the composite (differentiable) form: candle's fused layer norm has no backward.
+/// One op with its own backward (`layer_norm`): candle's fused layer norm has no backward.
 #[derive(Debug, Clone)]
 pub enum Norm {
-    Split { vis: (Tensor, Tensor), pos: (Tensor, Tensor), half: usize, eps: f32 },
+    Split { vis: (Tensor, Tensor), pos: (Tensor, Tensor), eps: f32 },
     Full { weight: Tensor, bias: Tensor, eps: f32 },
 }
 
@@ -66,7 +68,6 @@ impl Norm {
             NormKind::Split => Norm::Split {
                 vis: pair(vb.pp("vis"), d / 2)?,
                 pos: pair(vb.pp("pos"), d / 2)?,
-                half: d / 2,
                 eps,
             },
             NormKind::Full => {
@@ -77,14 +78,13 @@ impl Norm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        use candle_nn::ops::layer_norm_slow;
         match self {
-            Norm::Split { vis, pos, half, eps } => {
-                let v = layer_norm_slow(&x.narrow(D::Minus1, 0, *half)?, &vis.0, &vis.1, *eps)?;
-                let p = layer_norm_slow(&x.narrow(D::Minus1, *half, *half)?, &pos.0, &pos.1, *eps)?;
-                Tensor::cat(&[v, p], D::Minus1)
+            Norm::Split { vis, pos, eps } => {
+                let gamma = Tensor::cat(&[&vis.0, &pos.0], 0)?;
+                let beta = Tensor::cat(&[&vis.1, &pos.1], 0)?;
+                layer_norm_groups(x, &gamma, &beta, 2, *eps)
             }
-            Norm::Full { weight, bias, eps } => layer_norm_slow(x, weight, bias, *eps),
+            Norm::Full { weight, bias, eps } => layer_norm_groups(x, weight, bias, 1, *eps),
         }
     }
 }
