@@ -108,6 +108,7 @@ impl CustomOp3 for LnGroups {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::reference::assert_close;
     use candle_core::{Device, Var, D};
     use candle_nn::ops::layer_norm_slow;
 
@@ -131,13 +132,7 @@ mod tests {
                 })
                 .collect();
             let theirs = Tensor::cat(&parts, D::Minus1).unwrap();
-            let close = |a: &Tensor, b: &Tensor, what: &str| {
-                let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                let scale = b.iter().fold(1f32, |s, v| s.max(v.abs()));
-                let err = a.iter().zip(&b).fold(0f32, |e, (p, q)| e.max((p - q).abs()));
-                assert!(err <= 2e-5 * scale, "{shape:?} groups {groups}: {what} off by {err} (scale {scale})");
-            };
+            let close = |a: &Tensor, b: &Tensor, what: &str| assert_close(a, b, 2e-5, &format!("{shape:?} groups {groups}: {what}"));
             close(&ours, &theirs, "output");
             let go = (&ours * &wgt).unwrap().sum_all().unwrap().backward().unwrap();
             let gt = (&theirs * &wgt).unwrap().sum_all().unwrap().backward().unwrap();

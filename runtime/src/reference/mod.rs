@@ -36,6 +36,17 @@ pub(crate) fn cpu_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layou
     Ok(&s.as_slice::<f32>()?[a..b])
 }
 
+/// Test helper: the largest difference between two tensors, at most `tol` times the
+/// larger of 1 and `want`'s largest magnitude.
+#[cfg(test)]
+pub(crate) fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
+    let a = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let scale = b.iter().fold(1f32, |s, v| s.max(v.abs()));
+    let err = a.iter().zip(&b).fold(0f32, |e, (p, q)| e.max((p - q).abs()));
+    assert!(err <= tol * scale, "{what} off by {err} (scale {scale})");
+}
+
 /// Run `f` on a tensor's f32 data without copying it (the custom ops' backward passes).
 pub(crate) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;

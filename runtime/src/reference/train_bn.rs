@@ -139,6 +139,7 @@ impl CustomOp3 for BnTrain {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::reference::assert_close;
     use candle_core::{Device, Var};
 
     /// Forward, statistics and all three gradients against candle's composite of the same
@@ -163,13 +164,7 @@ mod tests {
                 if relu {
                     theirs = theirs.relu().unwrap();
                 }
-                let close = |a: &Tensor, b: &Tensor, what: &str| {
-                    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                    let scale = b.iter().fold(1f32, |s, v| s.max(v.abs()));
-                    let err = a.iter().zip(&b).fold(0f32, |e, (p, q)| e.max((p - q).abs()));
-                    assert!(err <= 2e-5 * scale, "{n}x{c}x{h}x{w} relu {relu}: {what} off by {err} (scale {scale})");
-                };
+                let close = |a: &Tensor, b: &Tensor, what: &str| assert_close(a, b, 2e-5, &format!("{n}x{c}x{h}x{w} relu {relu}: {what}"));
                 close(&ours, &theirs, "output");
                 close(&Tensor::new(mean, &dev).unwrap(), &m.flatten_all().unwrap(), "mean");
                 close(&Tensor::new(var, &dev).unwrap(), &v.flatten_all().unwrap(), "variance");
