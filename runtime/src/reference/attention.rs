@@ -2,9 +2,10 @@
 //! cross-attention).
 
 use candle_core::{Result, Tensor};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::VarBuilder;
 use sam_spec::Spec;
 
+use super::linear::Linear;
 use super::structured::{Mlp, Norm, StructuredLinear};
 
 /// One attention layer. With an MLP it is the classical post-norm block
@@ -30,7 +31,7 @@ impl AttentionBlock {
         let lat = &spec.latent;
         let linear = |name: &str| -> Result<Linear> {
             let v = vb.pp(name);
-            Ok(Linear::new(v.get((d, d), "weight")?, Some(v.get(d, "bias")?)))
+            Ok(Linear::new(v.get((d, d), "weight")?, v.get(d, "bias")?))
         };
         let halves = [d / 2, d / 2];
         let mlp = if with_mlp {

@@ -1,14 +1,15 @@
 //! The candle reference graph of a spec: the oracle for the generated engine and the model
 //! that training differentiates. Built from a `VarBuilder` whose names are the weight
-//! schema's (`vb.pp("latent").pp("self").pp(3)`). Four ops are ours, each tested against
-//! candle's own: the attention's softmax (`softmax`), the (split) LayerNorm (`layer_norm`)
-//! and, in training mode, the CNNs'
+//! schema's (`vb.pp("latent").pp("self").pp(3)`). Five ops are ours, each tested against
+//! candle's own: the attention's softmax (`softmax`), the (split) LayerNorm (`layer_norm`), the
+//! linear layers' bias (`linear`) and, in training mode, the CNNs'
 //! convolutions (`train_conv`) and BatchNorm with its ReLU (`train_bn`), each with a
 //! hand-written backward pass where candle's were most of a training step.
 
 mod attention;
 mod cnn;
 mod layer_norm;
+mod linear;
 mod model;
 pub(crate) mod softmax;
 mod structured;

@@ -1,11 +1,12 @@
 //! The whole SAM graph in candle, stage by stage, with every intermediate reachable.
 
-use candle_core::{bail, DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_core::{bail, DType, Device, Result, Tensor, D};
+use candle_nn::VarBuilder;
 use sam_spec::{Layout, Spec, TOKEN_STRIDE};
 
 use super::attention::AttentionBlock;
 use super::cnn::{Cnn, Fpn, Mode};
+use super::linear::Linear;
 
 // The pixel conventions (cell centres, window centres) are the engine's: one definition.
 pub use crate::engine::cell_centre;
@@ -28,7 +29,7 @@ impl PositionalEncoding {
             .enumerate()
             .map(|(i, w)| {
                 let v = vb.pp(i);
-                Ok(Linear::new(v.get((w[1], w[0]), "weight")?, Some(v.get(w[1], "bias")?)))
+                Ok(Linear::new(v.get((w[1], w[0]), "weight")?, v.get(w[1], "bias")?))
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { layers })

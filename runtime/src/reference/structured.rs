@@ -6,6 +6,7 @@ use candle_nn::VarBuilder;
 use sam_spec::{Activation, Mask, NormKind, BLOCK_NAMES};
 
 use super::layer_norm::layer_norm_groups;
+use super::linear::add_bias;
 
 /// `y = x Wᵀ + b` over (visual, positional) halves, computing only the blocks the mask
 /// keeps: output block `o` is `Σ_i x_i W_oiᵀ` over the kept input blocks `i`.
@@ -48,7 +49,7 @@ impl StructuredLinear {
             }
             outs.push(acc.expect("validated mask rows keep a block"));
         }
-        Tensor::cat(&outs, D::Minus1)?.broadcast_add(&self.bias)
+        add_bias(&Tensor::cat(&outs, D::Minus1)?, &self.bias)
     }
 }
 
