@@ -7,6 +7,8 @@
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
+use crate::kernels::elementwise::exp_f32;
+
 /// `softmax(x · scale, -1)`, differentiable. The scale is applied inside the op (the same
 /// f32 product as a separate multiply, so the same bits) so that the scores are not a full
 /// tensor more, forward and backward.
@@ -18,22 +20,93 @@ struct SoftmaxLast {
     scale: f32,
 }
 
+/// Partial sums and maxima run over this many lanes, so that LLVM vectorises them (a
+/// sequential f32 reduction cannot be reordered, and is latency-bound).
+const LANES: usize = 8;
+
+#[inline(always)]
+fn row_max_impl(row: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in m.iter_mut().zip(c) {
+            *a = a.max(v);
+        }
+    }
+    chunks.remainder().iter().chain(&m).copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// `exp(v − max)` of every element (Cephes' branch-free `exp_f32`, which vectorises; libm's
+/// scalar `expf` was 6% of a training step), in place when `store`, returning their sum.
+#[inline(always)]
+fn exp_sum_impl(row: &mut [f32], max: f32, store: bool) -> f32 {
+    let mut s = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for (a, v) in s.iter_mut().zip(c.iter_mut()) {
+            let e = exp_f32(*v - max);
+            if store {
+                *v = e;
+            }
+            *a += e;
+        }
+    }
+    let mut tail = 0f32;
+    for v in chunks.into_remainder() {
+        let e = exp_f32(*v - max);
+        if store {
+            *v = e;
+        }
+        tail += e;
+    }
+    s.iter().sum::<f32>() + tail
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn row_max_avx2(row: &[f32]) -> f32 {
+    row_max_impl(row)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn exp_sum_avx2(row: &mut [f32], max: f32, store: bool) -> f32 {
+    exp_sum_impl(row, max, store)
+}
+
+/// The same operations with and without AVX2 (no FMA contraction in Rust), so the same bits;
+/// the check is std's cached CPU feature test.
 fn row_max(row: &[f32]) -> f32 {
-    row.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { row_max_avx2(row) };
+    }
+    row_max_impl(row)
+}
+
+fn exp_sum(row: &mut [f32], max: f32, store: bool) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { exp_sum_avx2(row, max, store) };
+    }
+    exp_sum_impl(row, max, store)
 }
 
 /// One row's softmax, in place: the exponentials shifted by the row's maximum, over their sum.
 pub(crate) fn softmax_row(row: &mut [f32]) {
     let max = row_max(row);
-    row.iter_mut().for_each(|v| *v = (*v - max).exp());
-    let inv = 1.0 / row.iter().sum::<f32>();
+    let inv = 1.0 / exp_sum(row, max, true);
     row.iter_mut().for_each(|v| *v *= inv);
 }
 
-/// `log Σ exp(row)`, shifted by the row's maximum.
-pub(crate) fn logsumexp(row: &[f32]) -> f32 {
+/// `log Σ exp(row)`, shifted by the row's maximum (`scratch`: room for the row).
+pub(crate) fn logsumexp(row: &[f32], scratch: &mut Vec<f32>) -> f32 {
     let max = row_max(row);
-    max + row.iter().map(|&v| (v - max).exp()).sum::<f32>().ln()
+    scratch.clear();
+    scratch.extend_from_slice(row);
+    max + exp_sum(scratch, max, false).ln()
 }
 
 impl CustomOp1 for SoftmaxLast {
@@ -69,6 +142,27 @@ impl CustomOp1 for SoftmaxLast {
 mod tests {
     use super::*;
     use candle_core::{Device, Var, D};
+
+    /// The AVX2 build of the row helpers gives the portable build's bits, on lengths with
+    /// and without a tail.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_row_helpers_give_the_portable_bits() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        for n in [1usize, 7, 8, 9, 300, 4803] {
+            let row: Vec<f32> = (0..n).map(|i| ((i * 7919 % 113) as f32 - 56.0) * 0.37).collect();
+            // SAFETY: the CPU has AVX2.
+            let (m, m2) = (row_max_impl(&row), unsafe { row_max_avx2(&row) });
+            assert_eq!(m.to_bits(), m2.to_bits(), "max, {n}");
+            let (mut a, mut b) = (row.clone(), row.clone());
+            // SAFETY: as above.
+            let (sa, sb) = (exp_sum_impl(&mut a, m, true), unsafe { exp_sum_avx2(&mut b, m, true) });
+            assert_eq!(sa.to_bits(), sb.to_bits(), "sum, {n}");
+            assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()), "terms, {n}");
+        }
+    }
 
     /// Values and gradient against candle's differentiable composite (a multiply, then its
     /// softmax), on rows of several lengths and scales, with large and masked (very
