@@ -48,6 +48,52 @@ pub(crate) fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
     assert!(err <= tol * scale, "{what} off by {err} (scale {scale})");
 }
 
+/// Runs `f` compiled for AVX2 where the CPU has it (std's cached feature test), else as
+/// built: the training ops' row loops vectorise 8 wide instead of 4. The same operations
+/// either way (Rust never contracts to FMA), so the same bits. Mark the closure
+/// `#[inline(always)]`: LLVM otherwise keeps a large one out of line, built without AVX2.
+#[inline(always)]
+pub(crate) fn vectorised<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        // SAFETY: the CPU has AVX2.
+        return unsafe { avx2(f) };
+    }
+    f()
+}
+
+/// `Σ f(a_i, b_i, c_i)` with f32 partial sums over 8 lanes, added into an f64 every 1,024
+/// terms: it vectorises (a sequential f64 sum is latency-bound) and keeps about f64's
+/// accuracy over BatchNorm's planes of 10^5 terms. Call inside [`vectorised`].
+#[inline(always)]
+pub(crate) fn lane_sum(a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> f64 {
+    const BLOCK: usize = 1024;
+    let n = a.len().min(b.len()).min(c.len());
+    let mut total = 0f64;
+    for s in (0..n).step_by(BLOCK) {
+        let e = (s + BLOCK).min(n);
+        let (a, b, c) = (&a[s..e], &b[s..e], &c[s..e]);
+        let mut lanes = [0f32; 8];
+        let full = a.len() / 8 * 8;
+        for ((ca, cb), cc) in a[..full].chunks_exact(8).zip(b[..full].chunks_exact(8)).zip(c[..full].chunks_exact(8)) {
+            for l in 0..8 {
+                lanes[l] += f(ca[l], cb[l], cc[l]);
+            }
+        }
+        for i in full..a.len() {
+            total += f(a[i], b[i], c[i]) as f64;
+        }
+        for v in lanes {
+            total += v as f64;
+        }
+    }
+    total
+}
+
 /// Run `f` on a tensor's f32 data without copying it (the custom ops' backward passes).
 pub(crate) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;

@@ -62,36 +62,12 @@ fn exp_sum_impl(row: &mut [f32], max: f32, store: bool) -> f32 {
     s.iter().sum::<f32>() + tail
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn row_max_avx2(row: &[f32]) -> f32 {
-    row_max_impl(row)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn exp_sum_avx2(row: &mut [f32], max: f32, store: bool) -> f32 {
-    exp_sum_impl(row, max, store)
-}
-
-/// The same operations with and without AVX2 (no FMA contraction in Rust), so the same bits;
-/// the check is std's cached CPU feature test.
 fn row_max(row: &[f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2.
-        return unsafe { row_max_avx2(row) };
-    }
-    row_max_impl(row)
+    super::vectorised(#[inline(always)] || row_max_impl(row))
 }
 
 fn exp_sum(row: &mut [f32], max: f32, store: bool) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2.
-        return unsafe { exp_sum_avx2(row, max, store) };
-    }
-    exp_sum_impl(row, max, store)
+    super::vectorised(#[inline(always)] || exp_sum_impl(row, max, store))
 }
 
 /// One row's softmax, in place: the exponentials shifted by the row's maximum, over their sum.
@@ -143,8 +119,8 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var, D};
 
-    /// The AVX2 build of the row helpers gives the portable build's bits, on lengths with
-    /// and without a tail.
+    /// The AVX2 build of the row helpers (`vectorised`) gives the portable build's bits, on
+    /// lengths with and without a tail.
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn avx2_row_helpers_give_the_portable_bits() {
@@ -153,12 +129,10 @@ mod tests {
         }
         for n in [1usize, 7, 8, 9, 300, 4803] {
             let row: Vec<f32> = (0..n).map(|i| ((i * 7919 % 113) as f32 - 56.0) * 0.37).collect();
-            // SAFETY: the CPU has AVX2.
-            let (m, m2) = (row_max_impl(&row), unsafe { row_max_avx2(&row) });
+            let (m, m2) = (row_max_impl(&row), row_max(&row));
             assert_eq!(m.to_bits(), m2.to_bits(), "max, {n}");
             let (mut a, mut b) = (row.clone(), row.clone());
-            // SAFETY: as above.
-            let (sa, sb) = (exp_sum_impl(&mut a, m, true), unsafe { exp_sum_avx2(&mut b, m, true) });
+            let (sa, sb) = (exp_sum_impl(&mut a, m, true), exp_sum(&mut b, m, true));
             assert_eq!(sa.to_bits(), sb.to_bits(), "sum, {n}");
             assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()), "terms, {n}");
         }

@@ -8,7 +8,7 @@
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::{cpu_f32, with_data};
+use super::{cpu_f32, lane_sum, vectorised, with_data};
 use std::sync::{Arc, Mutex};
 
 /// `y [n, c, h, w]` normalised per channel with the batch's mean and biased variance, scaled
@@ -38,18 +38,30 @@ struct BnTrain {
     stats: Arc<Mutex<Stats>>,
 }
 
-/// Per-channel mean and biased variance (two passes, f64 sums) of `x [n, c, hw]`.
+/// Per-channel mean and biased variance (two passes, [`lane_sum`]s) of `x [n, c, hw]`.
 fn moments(x: &[f32], n: usize, c: usize, hw: usize) -> (Vec<f32>, Vec<f32>) {
     let count = (n * hw) as f64;
-    let planes = |ch: usize| (0..n).map(move |b| (b * c + ch) * hw);
+    let plane = |b: usize, ch: usize| &x[(b * c + ch) * hw..(b * c + ch + 1) * hw];
     let mut mean = vec![0f32; c];
     let mut var = vec![0f32; c];
-    for ch in 0..c {
-        let m = planes(ch).map(|o| x[o..o + hw].iter().map(|&v| v as f64).sum::<f64>()).sum::<f64>() / count;
-        let v = planes(ch).map(|o| x[o..o + hw].iter().map(|&v| (v as f64 - m) * (v as f64 - m)).sum::<f64>()).sum::<f64>() / count;
-        mean[ch] = m as f32;
-        var[ch] = v as f32;
-    }
+    // Loops, not iterator chains: those stay out of line, built without AVX2.
+    vectorised(#[inline(always)] || {
+        for ch in 0..c {
+            let mut s = 0f64;
+            for b in 0..n {
+                let p = plane(b, ch);
+                s += lane_sum(p, p, p, |v, _, _| v);
+            }
+            let m = (s / count) as f32;
+            let mut q = 0f64;
+            for b in 0..n {
+                let p = plane(b, ch);
+                q += lane_sum(p, p, p, |v, _, _| (v - m) * (v - m));
+            }
+            mean[ch] = m;
+            var[ch] = (q / count) as f32;
+        }
+    });
     (mean, var)
 }
 
@@ -65,17 +77,19 @@ impl CustomOp3 for BnTrain {
         let hw = h * w;
         let (mean, var) = moments(x, n, c, hw);
         let mut out = vec![0f32; x.len()];
-        for b in 0..n {
-            for ch in 0..c {
-                let scale = gamma[ch] / (var[ch] + self.eps).sqrt();
-                let shift = beta[ch] - mean[ch] * scale;
-                let o = (b * c + ch) * hw;
-                for (y, &v) in out[o..o + hw].iter_mut().zip(&x[o..o + hw]) {
-                    let t = v * scale + shift;
-                    *y = if self.relu { t.max(0.0) } else { t };
+        vectorised(#[inline(always)] || {
+            for b in 0..n {
+                for ch in 0..c {
+                    let scale = gamma[ch] / (var[ch] + self.eps).sqrt();
+                    let shift = beta[ch] - mean[ch] * scale;
+                    let o = (b * c + ch) * hw;
+                    for (y, &v) in out[o..o + hw].iter_mut().zip(&x[o..o + hw]) {
+                        let t = v * scale + shift;
+                        *y = if self.relu { t.max(0.0) } else { t };
+                    }
                 }
             }
-        }
+        });
         let mut s = self.stats.lock().map_err(|_| candle_core::Error::Msg("batch_norm_train: poisoned statistics".into()))?;
         *s = Stats { mean, var };
         Ok((CpuStorage::F32(out), l1.shape().clone()))
@@ -95,34 +109,34 @@ impl CustomOp3 for BnTrain {
             with_data(&grad.detach(), |g| {
                 with_data(&res.detach(), |r| {
                     // The gradient past the ReLU: zero where the output was clipped.
-                    let gi = |i: usize| if self.relu && r[i] <= 0.0 { 0.0 } else { g[i] };
+                    let relu = self.relu;
+                    let gi = move |g: f32, r: f32| if relu && r <= 0.0 { 0.0 } else { g };
+                    let plane = |b: usize, ch: usize| (b * c + ch) * hw..(b * c + ch + 1) * hw;
                     let mut dbeta = vec![0f32; c];
                     let mut dgamma = vec![0f32; c];
-                    for ch in 0..c {
-                        let (mut sg, mut sgx) = (0f64, 0f64);
-                        for b in 0..n {
-                            let o = (b * c + ch) * hw;
-                            for i in o..o + hw {
-                                let gv = gi(i) as f64;
-                                sg += gv;
-                                sgx += gv * ((xs[i] - mean[ch]) * inv[ch]) as f64;
-                            }
-                        }
-                        dbeta[ch] = sg as f32;
-                        dgamma[ch] = sgx as f32;
-                    }
                     let mut dx = vec![0f32; xs.len()];
-                    for ch in 0..c {
-                        let k = gm[ch] * inv[ch];
-                        let (mg, mgx) = ((dbeta[ch] as f64 / count) as f32, (dgamma[ch] as f64 / count) as f32);
-                        for b in 0..n {
-                            let o = (b * c + ch) * hw;
-                            for i in o..o + hw {
-                                let xh = (xs[i] - mean[ch]) * inv[ch];
-                                dx[i] = k * (gi(i) - mg - xh * mgx);
+                    vectorised(#[inline(always)] || {
+                        for ch in 0..c {
+                            let (m, iv) = (mean[ch], inv[ch]);
+                            let (mut sg, mut sgx) = (0f64, 0f64);
+                            for b in 0..n {
+                                let p = plane(b, ch);
+                                let (gp, xp, rp) = (&g[p.clone()], &xs[p.clone()], &r[p]);
+                                sg += lane_sum(gp, rp, rp, |g, r, _| gi(g, r));
+                                sgx += lane_sum(gp, xp, rp, |g, x, r| gi(g, r) * ((x - m) * iv));
+                            }
+                            dbeta[ch] = sg as f32;
+                            dgamma[ch] = sgx as f32;
+                            let k = gm[ch] * iv;
+                            let (mg, mgx) = ((sg / count) as f32, (sgx / count) as f32);
+                            for b in 0..n {
+                                let p = plane(b, ch);
+                                for (((d, &gv), &xv), &rv) in dx[p.clone()].iter_mut().zip(&g[p.clone()]).zip(&xs[p.clone()]).zip(&r[p]) {
+                                    *d = k * (gi(gv, rv) - mg - (xv - m) * iv * mgx);
+                                }
                             }
                         }
-                    }
+                    });
                     Ok((dx, dgamma, dbeta))
                 })
             })
