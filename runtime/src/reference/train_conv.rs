@@ -90,8 +90,12 @@ impl Geometry {
     fn col2im(&self, col: &[f32], x: &mut [f32]) {
         let s = self.s;
         self.for_each_run(|co, xo, n| {
-            for (i, v) in col[co..co + n].iter().enumerate() {
-                x[xo + i * s] += v;
+            let src = &col[co..co + n];
+            if s == 1 {
+                // Slices, not indices: bounds-checked indexing kept this loop scalar.
+                x[xo..xo + n].iter_mut().zip(src).for_each(|(a, &v)| *a += v);
+            } else {
+                x[xo..].iter_mut().step_by(s).zip(src).for_each(|(a, &v)| *a += v);
             }
         });
     }
