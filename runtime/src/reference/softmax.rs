@@ -36,28 +36,19 @@ fn row_max_impl(row: &[f32]) -> f32 {
     chunks.remainder().iter().chain(&m).copied().fold(f32::NEG_INFINITY, f32::max)
 }
 
-/// `exp(v − max)` of every element (Cephes' branch-free `exp_f32`, which vectorises; libm's
-/// scalar `expf` was 6% of a training step), in place when `store`, returning their sum.
+/// `Σ f(v)` over the row: partial sums over the lanes, then the tail in order.
 #[inline(always)]
-fn exp_sum_impl(row: &mut [f32], max: f32, store: bool) -> f32 {
+fn lane_sum_f32(row: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut s = [0f32; LANES];
-    let mut chunks = row.chunks_exact_mut(LANES);
+    let mut chunks = row.chunks_exact(LANES);
     for c in &mut chunks {
-        for (a, v) in s.iter_mut().zip(c.iter_mut()) {
-            let e = exp_f32(*v - max);
-            if store {
-                *v = e;
-            }
-            *a += e;
+        for (a, &v) in s.iter_mut().zip(c) {
+            *a += f(v);
         }
     }
     let mut tail = 0f32;
-    for v in chunks.into_remainder() {
-        let e = exp_f32(*v - max);
-        if store {
-            *v = e;
-        }
-        tail += e;
+    for &v in chunks.remainder() {
+        tail += f(v);
     }
     s.iter().sum::<f32>() + tail
 }
@@ -66,23 +57,27 @@ fn row_max(row: &[f32]) -> f32 {
     super::vectorised(#[inline(always)] || row_max_impl(row))
 }
 
-fn exp_sum(row: &mut [f32], max: f32, store: bool) -> f32 {
-    super::vectorised(#[inline(always)] || exp_sum_impl(row, max, store))
+/// `Σ exp(v − max)` with Cephes' branch-free `exp_f32`, which vectorises (libm's scalar
+/// `expf` was 6% of a training step).
+fn exp_sum(row: &[f32], max: f32) -> f32 {
+    super::vectorised(#[inline(always)] || lane_sum_f32(row, |v| exp_f32(v - max)))
 }
 
 /// One row's softmax, in place: the exponentials shifted by the row's maximum, over their sum.
 pub(crate) fn softmax_row(row: &mut [f32]) {
     let max = row_max(row);
-    let inv = 1.0 / exp_sum(row, max, true);
+    let sum = super::vectorised(#[inline(always)] || {
+        row.iter_mut().for_each(|v| *v = exp_f32(*v - max));
+        lane_sum_f32(row, |v| v)
+    });
+    let inv = 1.0 / sum;
     row.iter_mut().for_each(|v| *v *= inv);
 }
 
-/// `log Σ exp(row)`, shifted by the row's maximum (`scratch`: room for the row).
-pub(crate) fn logsumexp(row: &[f32], scratch: &mut Vec<f32>) -> f32 {
+/// `log Σ exp(row)`, shifted by the row's maximum.
+pub(crate) fn logsumexp(row: &[f32]) -> f32 {
     let max = row_max(row);
-    scratch.clear();
-    scratch.extend_from_slice(row);
-    max + exp_sum(scratch, max, false).ln()
+    max + exp_sum(row, max).ln()
 }
 
 impl CustomOp1 for SoftmaxLast {
@@ -131,9 +126,11 @@ mod tests {
             let row: Vec<f32> = (0..n).map(|i| ((i * 7919 % 113) as f32 - 56.0) * 0.37).collect();
             let (m, m2) = (row_max_impl(&row), row_max(&row));
             assert_eq!(m.to_bits(), m2.to_bits(), "max, {n}");
-            let (mut a, mut b) = (row.clone(), row.clone());
-            let (sa, sb) = (exp_sum_impl(&mut a, m, true), exp_sum(&mut b, m, true));
+            let (sa, sb) = (lane_sum_f32(&row, |v| exp_f32(v - m)), exp_sum(&row, m));
             assert_eq!(sa.to_bits(), sb.to_bits(), "sum, {n}");
+            let (mut a, mut b) = (row.clone(), row.clone());
+            a.iter_mut().for_each(|v| *v = exp_f32(*v - m) * (1.0 / sa));
+            softmax_row(&mut b);
             assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()), "terms, {n}");
         }
     }

@@ -345,11 +345,10 @@ impl candle_core::CustomOp1 for CrossEntropy {
     fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let (n, classes) = l.shape().dims2()?;
         let x = crate::reference::cpu_f32(s, l, "cross_entropy")?;
-        let mut scratch = Vec::with_capacity(classes);
         let loss = x
             .chunks_exact(classes)
             .zip(&self.target)
-            .map(|(row, &t)| softmax::logsumexp(row, &mut scratch) - row[t as usize])
+            .map(|(row, &t)| softmax::logsumexp(row) - row[t as usize])
             .collect();
         Ok((candle_core::CpuStorage::F32(loss), candle_core::Shape::from(n)))
     }
