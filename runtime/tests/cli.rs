@@ -127,3 +127,34 @@ fn cli_match_runs_each_built_variant_and_refuses_others() {
     let (ok, _, stderr) = sam(&["match", s, t, "--variant", "f8"]);
     assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("f8"), "{stderr}");
 }
+
+#[test]
+fn cli_spec_without_weights_applies_to_the_compiled_in_model() {
+    let d = data_dir().join("homography/boat");
+    let (s, t) = (d.join("1.png"), d.join("2.png"));
+    let (s, t) = (s.to_str().unwrap(), t.to_str().unwrap());
+    let dir = std::env::temp_dir().join(format!("sam-cli-spec-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = include_str!("../../model-spec/specs/sam-tiny.toml").replace("longer_side = 320", "longer_side = 256");
+    let spath = dir.join("spec.toml");
+    std::fs::write(&spath, &text).unwrap();
+    let count = |extra: &[&str]| {
+        let (ok, stdout, stderr) = sam(&[&["match", s, t, "--grid", "16"], extra].concat());
+        assert!(ok, "{stderr}");
+        serde_json::from_str::<serde_json::Value>(&stdout).unwrap().as_array().unwrap().len()
+    };
+    // The grid is laid on the network-resolution source, so its size follows the spec's rule.
+    let img = image::open(s).unwrap();
+    let grid = |spec: &sam_spec::Spec| {
+        let z = spec.input_size(img.width() as usize, img.height() as usize).unwrap();
+        z.width.div_ceil(16) * z.height.div_ceil(16)
+    };
+    let small = sam_spec::Spec::from_toml_str(&text).unwrap();
+    assert_eq!(count(&[]), grid(&sam_spec::Spec::shipped("sam-tiny").unwrap()));
+    assert_eq!(count(&["--spec", spath.to_str().unwrap()]), grid(&small));
+    assert_ne!(grid(&small), grid(&sam_spec::Spec::shipped("sam-tiny").unwrap()));
+    // A spec the compiled-in weights do not fit: one line, non-zero.
+    let (ok, _, stderr) = sam(&["match", s, t, "--spec", "sam"]);
+    assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("compiled-in"), "{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
+}

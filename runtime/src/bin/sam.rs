@@ -137,7 +137,8 @@ struct EvalArgs {
     /// Weights (safetensors); default: the model compiled into the binary.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// The spec of --weights; default: sam-tiny.
+    /// The spec of --weights, or of the compiled-in model (a file or a shipped name);
+    /// default: sam-tiny.
     #[arg(long)]
     spec: Option<String>,
     #[arg(long, default_value_t = 0)]
@@ -170,7 +171,8 @@ struct MatchArgs {
     /// Weights (safetensors); default: the model compiled into the binary.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// The spec of --weights (a file or a shipped name); default: sam-tiny.
+    /// The spec of --weights, or of the compiled-in model (a file or a shipped name);
+    /// default: sam-tiny.
     #[arg(long)]
     spec: Option<String>,
     /// Threads (0: all cores).
@@ -482,13 +484,30 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
 fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
     let opts = MatchOptions { mutual, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
+    let (spec, w) = model(weights, spec)?;
+    Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
+}
+
+/// The spec and weights a command runs: `--weights` (of `--spec`, default sam-tiny), or the
+/// model compiled in, under `--spec` where one is given (a copy of the shipped spec with
+/// another resize rule, say); the weights are checked against the spec either way.
+fn model(weights: &Option<PathBuf>, spec: &Option<String>) -> Result<(Spec, sam_runtime::weights::Weights), String> {
+    use sam_runtime::weights::Weights;
     match weights {
         Some(p) => {
             let spec = load_spec(spec.as_deref().unwrap_or("sam-tiny"))?;
-            let w = sam_runtime::weights::Weights::load(&spec, p).map_err(|e| e.to_string())?;
-            Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
+            let w = Weights::load(&spec, p).map_err(|e| e.to_string())?;
+            Ok((spec, w))
         }
-        None => Matcher::embedded(opts).map_err(|e| e.to_string()),
+        None => {
+            let (shipped, bytes) = sam_runtime::pipeline::default_model().ok_or("this build has no default model: pass --weights FILE")?;
+            let spec = match spec {
+                Some(s) => load_spec(s)?,
+                None => shipped,
+            };
+            let w = Weights::from_bytes(&spec, bytes).map_err(|e| format!("the compiled-in model under spec {}: {e}", spec.name))?;
+            Ok((spec, w))
+        }
     }
 }
 
@@ -534,18 +553,7 @@ fn maps_cmd(a: MapsArgs) -> Result<(), String> {
     use candle_core::{Device, Tensor, D};
     use sam_runtime::pipeline::{load_image, prepare};
     use sam_runtime::viz::{draw_maps, Heat};
-    let (spec, weights) = match &a.weights {
-        Some(p) => {
-            let spec = load_spec(a.spec.as_deref().unwrap_or("sam-tiny"))?;
-            let w = sam_runtime::weights::Weights::load(&spec, p).map_err(|e| e.to_string())?;
-            (spec, w)
-        }
-        None => {
-            let (spec, bytes) = sam_runtime::pipeline::default_model().ok_or("this build has no default model: pass --weights FILE")?;
-            let w = sam_runtime::weights::Weights::from_bytes(&spec, bytes).map_err(|e| e.to_string())?;
-            (spec, w)
-        }
-    };
+    let (spec, weights) = model(&a.weights, &a.spec)?;
     let (x, y) = a.query.split_once(',').ok_or("--query is x,y")?;
     let q: [f32; 2] = [x.trim().parse().map_err(|_| "--query x")?, y.trim().parse().map_err(|_| "--query y")?];
     let (src, tgt) = (load_image(&a.source).map_err(|e| e.to_string())?, load_image(&a.target).map_err(|e| e.to_string())?);
