@@ -4,25 +4,26 @@
 //! pixels; the pairs are at the training crop size, which sam-tiny does not resize). Next to
 //! `sam eval homography`, it says whether the model misses real pairs for want of fit or
 //! for the gap between synthetic and real pairs. Training photographs only.
-//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH]`
+//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT]`
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
-use sam_runtime::train::synth::{make_pair, Pair, Photos};
+use sam_runtime::train::synth::{make_pair, Pair, Photos, Warp};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH]"))).unwrap();
+    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH] [SHIFT]"))).unwrap();
     let pairs: u64 = args.get(2).map_or(20, |s| s.parse().unwrap());
     let warp: f64 = args.get(3).map_or(1.0, |s| s.parse().unwrap());
     let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
+    let shift: f64 = args.get(5).map_or(0.0, |s| s.parse().unwrap());
     let mut m = Matcher::<f32>::embedded(MatchOptions::default()).unwrap();
     let spec = m.spec().clone();
     // Errors of every query of every pair, coarse and refined (all have ground truth).
     let (mut coarse, mut refined) = (Vec::new(), Vec::new());
     for i in 0..pairs {
         // Seeds far from training's step seeds, so these exact pairs were not trained on.
-        let p = make_pair(&spec, &photos, w, h, 256, warp, 0x5EED_0000_0000 + i);
+        let p = make_pair(&spec, &photos, w, h, 256, Warp { strength: warp, shift }, 0x5EED_0000_0000 + i);
         let (s, t) = (image_of(&spec, &p, &p.source), image_of(&spec, &p, &p.target));
         let q: Vec<[f32; 2]> = p.queries.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
         let out = m.match_points(&s, &t, &q).unwrap();
@@ -32,7 +33,7 @@ fn main() {
             refined.push(err(mt.target));
         }
     }
-    println!("{pairs} synthetic pairs {w}x{h}, warp {warp}, {} queries", coarse.len());
+    println!("{pairs} synthetic pairs {w}x{h}, warp {warp}, shift {shift}, {} queries", coarse.len());
     println!("eta (px)   {}", MA_ETAS.map(|e| format!("{e:>6}")).join(""));
     for (name, errors) in [("coarse", &coarse), ("refined", &refined)] {
         println!("{name:<10} {}", MA_ETAS.map(|e| format!("{:>6.3}", ma(errors, e).unwrap_or(0.0))).join(""));

@@ -119,12 +119,12 @@ fn learning_rate_warms_up_decays_and_restarts() {
 
 #[test]
 fn wider_warps_still_give_valid_pairs() {
-    use sam_runtime::train::synth::make_pair;
+    use sam_runtime::train::synth::{make_pair, Warp};
     let spec = common::tiny_spec(64);
     let photos = photos();
-    for warp in [0.5, 1.0, 2.0, 3.0] {
+    for (strength, shift) in [(0.5, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (1.0, 0.25), (1.0, 0.5), (2.0, 0.5)] {
         for seed in 0..20 {
-            let p = make_pair(&spec, &photos, 64, 48, 64, warp, seed);
+            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength, shift }, seed);
             assert!(p.queries.len() >= 16 && p.queries.len() == p.truth.len());
             for (q, t) in p.queries.iter().zip(&p.truth) {
                 assert!(q[0] < 64 && q[1] < 48, "query {q:?} outside the source");
@@ -132,6 +132,28 @@ fn wider_warps_still_give_valid_pairs() {
             }
         }
     }
+}
+
+/// The shift moves the target's content: the mean displacement of a pair's queries (truth
+/// minus query) spreads over a good part of the crop, where without it it stays near zero;
+/// and a shift of 0 draws exactly the default pairs (old runs resume on the same data).
+#[test]
+fn shifted_targets_move_the_content() {
+    use sam_runtime::train::synth::{make_pair, Warp};
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    let spread = |shift: f64| {
+        let mut worst: f64 = 0.0;
+        for seed in 0..40 {
+            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength: 1.0, shift }, seed);
+            let n = p.queries.len() as f64;
+            let dx = p.queries.iter().zip(&p.truth).map(|(q, t)| t[0] as f64 - q[0] as f64).sum::<f64>() / n;
+            worst = worst.max(dx.abs() / 64.0);
+        }
+        worst
+    };
+    let (still, moved) = (spread(0.0), spread(0.5));
+    assert!(still < 0.12 && moved > 0.25, "largest mean horizontal displacement over 40 pairs: {still:.3} of the crop unshifted, {moved:.3} shifted");
 }
 
 /// The loss's fused cross-entropy against candle's differentiable composite (log_softmax,

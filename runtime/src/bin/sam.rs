@@ -225,6 +225,10 @@ struct TrainArgs {
     /// 0.75-1.35; 2 = ±46°, 0.56-1.8 (nearer the evaluation's harder pairs).
     #[arg(long, default_value_t = 1.0)]
     warp: f64,
+    /// The synthetic target's centre moved by up to ±F of the crop (0 to 0.5): without it the
+    /// two crops share their centre, and the matcher learns that correspondents stay put.
+    #[arg(long, default_value_t = 0.0)]
+    shift: f64,
     /// Batches of the spec's L queries per pair in the match phase, sharing the pair's CNN
     /// encodings (a larger batch for less than its price).
     #[arg(long, default_value_t = 1)]
@@ -277,7 +281,10 @@ fn train(a: TrainArgs) -> Result<(), String> {
     if !(a.warp.is_finite() && a.warp > 0.0 && a.warp <= 4.0) {
         return Err(format!("--warp must be in (0, 4], not {}", a.warp));
     }
-    cfg.warp = a.warp;
+    if !(a.shift.is_finite() && (0.0..=0.5).contains(&a.shift)) {
+        return Err(format!("--shift must be in [0, 0.5], not {}", a.shift));
+    }
+    cfg.warp = sam_runtime::train::synth::Warp { strength: a.warp, shift: a.shift };
     cfg.restart = a.restart_at;
     if let Some(d) = a.decay {
         cfg.decay = d;

@@ -75,8 +75,8 @@ pub struct Config {
     /// Step at which warm-up and decay start (a warm restart when resuming past the first
     /// schedule's floor).
     pub restart: u64,
-    /// Strength of the synthetic target warp (1 = the default range; see `synth::make_pair`).
-    pub warp: f64,
+    /// The synthetic target's warp (see `synth::Warp`).
+    pub warp: synth::Warp,
 }
 
 impl Config {
@@ -93,7 +93,7 @@ impl Config {
             decay: 30_000,
             lr_floor: 3e-5,
             restart: 0,
-            warp: 1.0,
+            warp: synth::Warp::default(),
         }
     }
 

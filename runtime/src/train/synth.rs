@@ -202,13 +202,33 @@ fn render(spec: &Spec, img: &RgbImage, to_photo: &Homography, width: usize, heig
     out
 }
 
+/// The target's random warp relative to the source crop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Warp {
+    /// Rotation up to ±0.4·strength rad, relative scale log-uniform over strength × [ln 0.75,
+    /// ln 1.35] (uniform over [0.75, 1.35] at 1, the original draw), corner jitter
+    /// ±0.15·strength of the crop (capped at ±0.25). 1 is the range the matcher was first
+    /// trained on.
+    pub strength: f64,
+    /// The target's centre moved by up to ±shift of the crop's width and height (uniform).
+    /// At 0 both crops are centred on the same photo point, so that a query's correspondent
+    /// sits near its own position and the matcher can lean on the positional half alone;
+    /// real pairs (homogr-BruggeTower, -Eiffel, -LePoint1) move by a third of the image.
+    pub shift: f64,
+}
+
+impl Default for Warp {
+    fn default() -> Warp {
+        Warp { strength: 1.0, shift: 0.0 }
+    }
+}
+
 /// A random pair with at most `queries` queries (at least a quarter of them valid).
-/// `warp` scales the target's random warp: rotation up to ±0.4·warp rad, relative scale
-/// log-uniform over warp × [ln 0.75, ln 1.35] (uniform over [0.75, 1.35] at warp = 1, the
-/// original draw), corner jitter ±0.15·warp of the crop (capped at ±0.25). 1 is the range the
-/// matcher was first trained on; larger values reach the evaluation's harder pairs.
-pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, warp: f64, seed: u64) -> Pair {
+/// `Warp::default()` draws the pairs the matcher was first trained on (a shift of 0 draws no
+/// extra numbers, so that old runs resume on the same pairs).
+pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, w: Warp, seed: u64) -> Pair {
     let mut rng = SplitMix::new(seed);
+    let warp = w.strength;
     loop {
         let img = &photos.images[(rng.next_u64() % photos.images.len() as u64) as usize];
         let (pw, ph) = (img.width() as f64, img.height() as f64);
@@ -226,6 +246,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
         } else {
             (warp * (0.75f64.ln() + rng.uniform() * (1.35f64 / 0.75).ln())).exp()
         };
+        let (tx, ty) = if w.shift > 0.0 { ((rng.uniform() - 0.5) * 2.0 * w.shift * cw, (rng.uniform() - 0.5) * 2.0 * w.shift * ch) } else { (0.0, 0.0) };
         let jitter = (0.3 * warp).min(0.5);
         let corners = [(0.0, 0.0), (width as f64, 0.0), (width as f64, height as f64), (0.0, height as f64)];
         let mut photo_pts = [(0.0, 0.0); 4];
@@ -233,7 +254,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
             let (px, py) = (ox + x * s - cx, oy + y * s - cy);
             let (jx, jy) = ((rng.uniform() - 0.5) * jitter * cw, (rng.uniform() - 0.5) * jitter * ch);
             let (rx, ry) = (ang.cos() * px - ang.sin() * py, ang.sin() * px + ang.cos() * py);
-            photo_pts[i] = (cx + sc * rx + jx, cy + sc * ry + jy);
+            photo_pts[i] = (cx + tx + sc * rx + jx, cy + ty + sc * ry + jy);
         }
         let Some(tgt_h) = from_points(&corners, &photo_pts) else { continue };
         let Some(photo_to_tgt) = invert(&tgt_h) else { continue };
