@@ -4,7 +4,8 @@
 //! pixels; the pairs are at the training crop size, which sam-tiny does not resize). Next to
 //! `sam eval homography`, it says whether the model misses real pairs for want of fit or
 //! for the gap between synthetic and real pairs. Training photographs only.
-//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT]`
+//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS]`
+//! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model)
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -12,12 +13,18 @@ use sam_runtime::train::synth::{make_pair, Pair, Photos, Warp};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH] [SHIFT]"))).unwrap();
+    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS]"))).unwrap();
     let pairs: u64 = args.get(2).map_or(20, |s| s.parse().unwrap());
     let warp: f64 = args.get(3).map_or(1.0, |s| s.parse().unwrap());
     let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
     let shift: f64 = args.get(5).map_or(0.0, |s| s.parse().unwrap());
-    let mut m = Matcher::<f32>::embedded(MatchOptions::default()).unwrap();
+    let mut m = match args.get(6) {
+        Some(w) => {
+            let spec = sam_spec::Spec::shipped("sam-tiny").unwrap();
+            Matcher::<f32>::new(&spec, &sam_runtime::weights::Weights::load(&spec, w).unwrap(), MatchOptions::default()).unwrap()
+        }
+        None => Matcher::<f32>::embedded(MatchOptions::default()).unwrap(),
+    };
     let spec = m.spec().clone();
     // Errors of every query of every pair, coarse and refined (all have ground truth).
     let (mut coarse, mut refined) = (Vec::new(), Vec::new());
