@@ -149,10 +149,10 @@ fn cli_spec_without_weights_applies_to_the_compiled_in_model() {
         let z = spec.input_size(img.width() as usize, img.height() as usize).unwrap();
         z.width.div_ceil(16) * z.height.div_ceil(16)
     };
-    let small = sam_spec::Spec::from_toml_str(&text).unwrap();
-    assert_eq!(count(&[]), grid(&sam_spec::Spec::shipped("sam-tiny").unwrap()));
+    let (shipped, small) = (sam_spec::Spec::shipped("sam-tiny").unwrap(), sam_spec::Spec::from_toml_str(&text).unwrap());
+    assert_eq!(count(&[]), grid(&shipped));
     assert_eq!(count(&["--spec", spath.to_str().unwrap()]), grid(&small));
-    assert_ne!(grid(&small), grid(&sam_spec::Spec::shipped("sam-tiny").unwrap()));
+    assert_ne!(grid(&small), grid(&shipped));
     // A spec the compiled-in weights do not fit: one line, non-zero.
     let (ok, _, stderr) = sam(&["match", s, t, "--spec", "sam"]);
     assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("compiled-in"), "{stderr}");

@@ -135,8 +135,7 @@ fn wider_warps_still_give_valid_pairs() {
 }
 
 /// The shift moves the target's content: the mean displacement of a pair's queries (truth
-/// minus query) spreads over a good part of the crop, where without it it stays near zero;
-/// and a shift of 0 draws exactly the default pairs (old runs resume on the same data).
+/// minus query) spreads over a good part of the crop, where without it it stays near zero.
 #[test]
 fn shifted_targets_move_the_content() {
     use sam_runtime::train::synth::{make_pair, Warp};
