@@ -3,7 +3,8 @@
 //! the engine; MA of the coarse and refined matches at the evaluation's thresholds (network
 //! pixels; the pairs are at the training crop size, which sam-tiny does not resize). Next to
 //! `sam eval homography`, it says whether the model misses real pairs for want of fit or
-//! for the gap between synthetic and real pairs. Training photographs only.
+//! for the gap between synthetic and real pairs; the coarse misses by position say whether
+//! it fails at the borders. Training photographs only.
 //! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS]`
 //! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model)
 use image::{DynamicImage, GrayImage, RgbImage};
@@ -28,6 +29,9 @@ fn main() {
     let spec = m.spec().clone();
     // Errors of every query of every pair, coarse and refined (all have ground truth).
     let (mut coarse, mut refined) = (Vec::new(), Vec::new());
+    // Coarse misses by where the query sits (eighths of the height, of the width): a miss is
+    // more than two 1/4-resolution cells (8 px) off, the evaluation's 20 px at its 2.5x scale.
+    let (mut rows, mut cols) = ([(0usize, 0usize); 8], [(0usize, 0usize); 8]);
     for i in 0..pairs {
         // Seeds far from training's step seeds, so these exact pairs were not trained on.
         let p = make_pair(&spec, &photos, w, h, 256, Warp { strength: warp, shift }, 0x5EED_0000_0000 + i);
@@ -37,6 +41,10 @@ fn main() {
         for (mt, gt) in out.matches.iter().zip(&p.truth) {
             let err = |a: [f32; 2]| Some(((a[0] - gt[0]) as f64).hypot((a[1] - gt[1]) as f64));
             coarse.push(err(mt.coarse));
+            let miss = usize::from(err(mt.coarse).is_some_and(|e| e > 8.0));
+            let (r, c) = ((mt.source[1] as usize * 8 / h).min(7), (mt.source[0] as usize * 8 / w).min(7));
+            rows[r] = (rows[r].0 + 1, rows[r].1 + miss);
+            cols[c] = (cols[c].0 + 1, cols[c].1 + miss);
             refined.push(err(mt.target));
         }
     }
@@ -45,6 +53,10 @@ fn main() {
     for (name, errors) in [("coarse", &coarse), ("refined", &refined)] {
         println!("{name:<10} {}", MA_ETAS.map(|e| format!("{:>6.3}", ma(errors, e).unwrap_or(0.0))).join(""));
     }
+    let shares = |b: [(usize, usize); 8]| b.map(|(n, m)| format!("{:>6.2}", m as f64 / n.max(1) as f64)).join("");
+    println!("coarse misses (> 8 px) by eighth of the source");
+    println!("top to bottom {}", shares(rows));
+    println!("left to right {}", shares(cols));
 }
 
 /// The pair's normalised planes back to 8-bit pixels (`v · std + mean`, over the scale).
