@@ -40,8 +40,9 @@ fn main() {
         let out = m.match_points(&s, &t, &q).unwrap();
         for (mt, gt) in out.matches.iter().zip(&p.truth) {
             let err = |a: [f32; 2]| Some(((a[0] - gt[0]) as f64).hypot((a[1] - gt[1]) as f64));
-            coarse.push(err(mt.coarse));
-            let miss = usize::from(err(mt.coarse).is_some_and(|e| e > 8.0));
+            let e = err(mt.coarse);
+            coarse.push(e);
+            let miss = usize::from(e.is_some_and(|e| e > 8.0));
             let (r, c) = ((mt.source[1] as usize * 8 / h).min(7), (mt.source[0] as usize * 8 / w).min(7));
             rows[r] = (rows[r].0 + 1, rows[r].1 + miss);
             cols[c] = (cols[c].0 + 1, cols[c].1 + miss);
