@@ -5,8 +5,9 @@
 //! `sam eval homography`, it says whether the model misses real pairs for want of fit or
 //! for the gap between synthetic and real pairs; the coarse misses by position say whether
 //! it fails at the borders. Training photographs only.
-//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS]`
-//! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model)
+//! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS [SPEC]]`
+//! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model; SPEC: a spec file
+//! for them instead of sam-tiny.toml)
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -14,14 +15,17 @@ use sam_runtime::train::synth::{make_pair, Pair, Photos, Warp};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS]"))).unwrap();
+    let photos = Photos::load_dir(std::path::Path::new(args.get(1).expect("usage: synth_probe PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS [SPEC]]"))).unwrap();
     let pairs: u64 = args.get(2).map_or(20, |s| s.parse().unwrap());
     let warp: f64 = args.get(3).map_or(1.0, |s| s.parse().unwrap());
     let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
     let shift: f64 = args.get(5).map_or(0.0, |s| s.parse().unwrap());
     let mut m = match args.get(6) {
         Some(w) => {
-            let spec = sam_spec::Spec::shipped("sam-tiny").unwrap();
+            let spec = match args.get(7) {
+                Some(f) => sam_spec::Spec::load(f).unwrap(),
+                None => sam_spec::Spec::shipped("sam-tiny").unwrap(),
+            };
             Matcher::<f32>::new(&spec, &sam_runtime::weights::Weights::load(&spec, w).unwrap(), MatchOptions::default()).unwrap()
         }
         None => Matcher::<f32>::embedded(MatchOptions::default()).unwrap(),

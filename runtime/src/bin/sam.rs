@@ -143,6 +143,10 @@ struct EvalArgs {
     spec: Option<String>,
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Seed of the homography and pose RANSAC: with a few pairs their AUCs swing with it,
+    /// so compare matchers over several.
+    #[arg(long, default_value_t = 0)]
+    ransac_seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -527,7 +531,8 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
         EvalKind::Sparse(a) => ("sparse", a, |r, p, o, f| eval::sparse(r, p, o, f)),
         EvalKind::Pose(a) => ("pose", a, |r, p, o, f| eval::pose(r, p, o, f)),
     };
-    let opts = EvalOptions { stride: a.stride, ..Default::default() };
+    let mut opts = EvalOptions { stride: a.stride, ..Default::default() };
+    opts.ransac.seed = a.ransac_seed;
     // Drawn on a terminal only (indicatif hides it otherwise).
     let bar = indicatif::ProgressBar::new(0).with_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} pairs {elapsed}").unwrap_or(indicatif::ProgressStyle::default_bar()),
