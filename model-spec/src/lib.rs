@@ -151,6 +151,33 @@ impl Spec {
         Ok(InputSize { width: rw, height: rh })
     }
 
+    /// The refinement's input size for an image of `width × height` (see
+    /// [`Refinement::longer_side`]); `None` when it refines on the network input.
+    pub fn refinement_size(&self, width: usize, height: usize) -> Result<Option<InputSize>, SizeError> {
+        let net = self.input_size(width, height)?;
+        let Some(cap) = self.refinement.longer_side.filter(|_| self.refinement.enabled) else { return Ok(None) };
+        let mut side = cap.min(width.max(height)).max(self.input.longer_side);
+        let mut s = self.clone();
+        loop {
+            s.input.longer_side = side;
+            match s.input_size(width, height) {
+                Ok(size) => return Ok((size != net).then_some(size)),
+                // Shrink towards the network's size until it fits `max_pixels`.
+                Err(SizeError::TooLarge { .. }) if side > self.input.longer_side => {
+                    side = (side * 15 / 16).max(self.input.longer_side)
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The refinement window's side on features `ratio` times finer than the network
+    /// input: the same reach in network pixels, kept odd.
+    pub fn refinement_window(&self, ratio: f32) -> usize {
+        let r = self.refinement.window / 2;
+        2 * ((r as f32 * ratio.max(1.0)).round() as usize) + 1
+    }
+
     pub fn schema(&self) -> Vec<TensorSpec> {
         schema(self)
     }
@@ -215,20 +242,30 @@ impl Spec {
             latent += t * slin(&st.output, d, d) + n * (qk / 2 + slin(&st.value, d, d)) + attn(t, n);
         }
         let corr = 2 * l.min(queries.max(1)) * t * d;
-        let refinement = if self.refinement.enabled {
-            let cnn = self.refinement_cnn();
-            let mut f = 2 * cnn_flops(cnn, cin, w, h);
-            let mut stride = 1;
-            for s in &cnn.stages {
-                stride *= s.stride();
-                f += 2 * 2 * (w / stride) * (h / stride) * s.channels() * self.refinement.fpn_channels;
-            }
-            let win = self.refinement.window;
-            f + 2 * queries * win * win * self.refinement.fpn_channels
-        } else {
-            0
-        };
+        let refinement = self.refinement_flops(size, self.refinement.window, queries);
         Flops { backbone: backbone + pe, latent: target_proj + batches * (latent + corr), refinement }
+    }
+
+    /// [`flops`](Self::flops) with the refinement on inputs of its own size `refine`
+    /// ([`refinement_size`](Self::refinement_size)), its window scaled with them.
+    pub fn flops_refined_at(&self, size: InputSize, refine: InputSize, queries: usize) -> Flops {
+        let ratio = refine.width as f32 / size.width as f32;
+        Flops { refinement: self.refinement_flops(refine, self.refinement_window(ratio), queries), ..self.flops(size, queries) }
+    }
+
+    fn refinement_flops(&self, size: InputSize, win: usize, queries: usize) -> usize {
+        if !self.refinement.enabled {
+            return 0;
+        }
+        let (w, h) = (size.width, size.height);
+        let cnn = self.refinement_cnn();
+        let mut f = 2 * cnn_flops(cnn, self.input.color.channels(), w, h);
+        let mut stride = 1;
+        for s in &cnn.stages {
+            stride *= s.stride();
+            f += 2 * 2 * (w / stride) * (h / stride) * s.channels() * self.refinement.fpn_channels;
+        }
+        f + 2 * queries * win * win * self.refinement.fpn_channels
     }
 
     /// A multi-line human summary: stages, token sizes, parameters.
@@ -292,11 +329,11 @@ impl Spec {
             } else {
                 let _ = writeln!(s, "refinement.cnn: same stages as the backbone, own weights");
             }
-            let _ = writeln!(
-                s,
-                "refinement: FPN -> {} channels at full resolution, window {}x{}",
-                r.fpn_channels, r.window, r.window
-            );
+            let at = match r.longer_side {
+                Some(side) => format!("on its own input (longer side up to {side}, the window scaled with it)"),
+                None => "at the network input's resolution".to_string(),
+            };
+            let _ = writeln!(s, "refinement: FPN -> {} channels {at}, window {}x{}", r.fpn_channels, r.window, r.window);
         } else {
             let _ = writeln!(s, "refinement: disabled");
         }
@@ -466,6 +503,11 @@ impl Validator {
                 self.err("refinement.fpn_channels", "must be positive");
             }
             self.positive_finite("refinement.scale", r.scale);
+            if let Some(side) = r.longer_side {
+                if side < s.input.longer_side {
+                    self.err("refinement.longer_side", format!("must be at least input.longer_side ({}), got {side}", s.input.longer_side));
+                }
+            }
         }
         if inp.divisible_by == 0 || !inp.divisible_by.is_multiple_of(need_div.max(1)) {
             self.err(

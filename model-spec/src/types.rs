@@ -209,4 +209,10 @@ pub struct Refinement {
     /// paper: "the previous CNN backbone is used for refinement"), with its own weights.
     #[serde(default)]
     pub cnn: Option<Cnn>,
+    /// The refinement's own input: the image resized to this longer side, but never past
+    /// the original's nor under the network input's (absent: the network input). The paper
+    /// refines at full resolution; a matcher trained small can refine on a finer copy. The
+    /// window then grows with the ratio, keeping its reach in network pixels.
+    #[serde(default)]
+    pub longer_side: Option<usize>,
 }

@@ -11,7 +11,7 @@ use sam_spec::Spec;
 use crate::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
 use crate::kernels::peak::fma_peak_gflops;
 use crate::kernels::Elem;
-use crate::pipeline::{prepare, Prepared};
+use crate::pipeline::{prepare, prepare_refinement, Prepared};
 use crate::reference::{self, Sam};
 use crate::weights;
 
@@ -166,6 +166,9 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
     let eng = Engine::<E>::new(spec, &w, opts).map_err(|e| e.to_string())?;
     let ps = prepare(spec, source, "source").map_err(|e| e.to_string())?;
     let pt = prepare(spec, target, "target").map_err(|e| e.to_string())?;
+    // The refinement on finer inputs of its own where the spec says so, as `Matcher` runs it.
+    let fine = |img, name| prepare_refinement(spec, img, name).map_err(|e| e.to_string());
+    let (rs, rt) = (fine(source, "source")?, fine(target, "target")?);
     let q = grid(&ps);
     let l = spec.latent.queries;
     let mut ws = eng.workspace();
@@ -177,11 +180,17 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
         let t0 = Instant::now();
         eng.encode_backbone(&ps, &mut ws, &mut es).map_err(|e| e.to_string())?;
         let r0 = Instant::now();
-        eng.encode_refinement(&mut ws, &mut es);
+        match &rs {
+            Some(r) => eng.encode_refinement_from(r, &mut ws, &mut es).map_err(|e| e.to_string())?,
+            None => eng.encode_refinement(&mut ws, &mut es),
+        }
         let r1 = Instant::now();
         eng.encode_backbone(&pt, &mut ws, &mut et).map_err(|e| e.to_string())?;
         let r2 = Instant::now();
-        eng.encode_refinement(&mut ws, &mut et);
+        match &rt {
+            Some(r) => eng.encode_refinement_from(r, &mut ws, &mut et).map_err(|e| e.to_string())?,
+            None => eng.encode_refinement(&mut ws, &mut et),
+        }
         let t1 = Instant::now();
         eng.prepare_target(&mut ws, &mut et);
         let t2 = Instant::now();
@@ -205,11 +214,19 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
     };
     let tensor = |p: &Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).map_err(|e| e.to_string());
     let (st, tt) = (tensor(&ps)?, tensor(&pt)?);
+    let fine_t = |r: &Option<Prepared>| r.as_ref().map(&tensor).transpose();
+    let (rst, rtt) = (fine_t(&rs)?, fine_t(&rt)?);
     // The reference's whole match_grid, and its encoding + first batch alone.
     let reference_run = |sam: &Sam| -> Result<(f64, f64), String> {
         let t0 = Instant::now();
-        let s = sam.encode(&st).map_err(|e| e.to_string())?;
-        let t = sam.encode(&tt).map_err(|e| e.to_string())?;
+        // Without finer inputs' features computed twice: the network input's are skipped.
+        let mut s = sam.encode_mode(&st, reference::Mode::Eval, rst.is_none()).map_err(|e| e.to_string())?;
+        let mut t = sam.encode_mode(&tt, reference::Mode::Eval, rtt.is_none()).map_err(|e| e.to_string())?;
+        for (e, r) in [(&mut s, &rst), (&mut t, &rtt)] {
+            if let Some(r) = r {
+                sam.refine_from(e, r).map_err(|e| e.to_string())?;
+            }
+        }
         let mut one = 0.0;
         for (i, chunk) in q.chunks(l).enumerate() {
             sam.match_batch(&s, &t, chunk, None).map_err(|e| e.to_string())?;
@@ -240,7 +257,11 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
         }
     }
     let size = sam_spec::InputSize { width: ps.width, height: ps.height };
-    let gflop = spec.flops(size, q.len()).total() as f64 * 1e-9;
+    let flops = match &rs {
+        Some(r) => spec.flops_refined_at(size, sam_spec::InputSize { width: r.width, height: r.height }, q.len()),
+        None => spec.flops(size, q.len()),
+    };
+    let gflop = flops.total() as f64 * 1e-9;
     let names = ["backbone", "refinement", "target", "batches", "batch", "match_grid"];
     let mb = |b: usize| b as f64 / 1e6;
     let (weights_mb, activations_mb) = (mb(eng.weight_bytes()), mb(ws.bytes() + es.bytes() + et.bytes()));

@@ -8,7 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::pipeline::{load_image, prepare};
+use sam_runtime::pipeline::{load_image, prepare, prepare_refinement};
 use sam_runtime::weights;
 
 struct Counting;
@@ -42,9 +42,9 @@ fn steady_state<E: sam_runtime::kernels::Elem>() {
     let w = weights::init(&spec, 2);
     let load = |rel: &str| {
         let img = load_image(common::data_dir().join(rel)).unwrap().crop_imm(100, 100, 320, 240);
-        prepare(&spec, &img, rel).unwrap()
+        (prepare(&spec, &img, rel).unwrap(), prepare_refinement(&spec, &img, rel).unwrap().unwrap())
     };
-    let (s, t) = (load("homography/boat/1.png"), load("homography/boat/2.png"));
+    let ((s, sr), (t, tr)) = (load("homography/boat/1.png"), load("homography/boat/2.png"));
     let q: Vec<[usize; 2]> = (0..100).map(|i| [(i * 13) % s.width, (i * 7) % s.height]).collect();
     for threads in [1, 2] {
         let eng = Engine::<E>::new(&spec, &w, &EngineOptions { threads, ..Default::default() }).unwrap();
@@ -56,6 +56,12 @@ fn steady_state<E: sam_runtime::kernels::Elem>() {
             eng.encode(&t, &mut ws, et).unwrap();
             eng.match_batch(&mut ws, es, et, &q, out, None).unwrap();
             eng.match_batch(&mut ws, es, et, &q[..37], out, None).unwrap();
+            // Refinement on finer inputs of its own (sam-tiny's longer_side).
+            for (p, r, e) in [(&s, &sr, &mut *es), (&t, &tr, &mut *et)] {
+                eng.encode_backbone(p, &mut ws, e).unwrap();
+                eng.encode_refinement_from(r, &mut ws, e).unwrap();
+            }
+            eng.match_batch(&mut ws, es, et, &q, out, None).unwrap();
         };
         run(&mut es, &mut et, &mut out);
         let first = out.clone();

@@ -8,7 +8,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
 use sam_runtime::kernels::{Buf, Isa};
-use sam_runtime::pipeline::{load_image, prepare, Prepared};
+use sam_runtime::pipeline::{load_image, prepare, prepare_refinement, Prepared};
 use sam_runtime::reference::{self, Sam};
 use sam_runtime::weights;
 use sam_spec::Spec;
@@ -121,6 +121,60 @@ fn an_own_refinement_cnn_without_a_full_resolution_stage_matches_the_reference()
         spec.refinement.fpn_upsample = mode;
         spec.validate().unwrap();
         check_against_reference(&spec, 5, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+    }
+}
+
+#[test]
+fn a_finer_refinement_input_matches_the_reference() {
+    // Network input 128x96, refinement input 320x240 (2.5x: a window of 27, fractional
+    // refined matches in network pixels).
+    let mut spec = common::tiny_spec(128);
+    spec.refinement.longer_side = Some(1024);
+    let w = weights::init(&spec, 8);
+    let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), &spec).unwrap();
+    let img = |rel: &str| load_image(common::data_dir().join(rel)).unwrap().crop_imm(300, 200, 320, 240);
+    let (si, ti) = (img("homography/boat/1.png"), img("homography/boat/2.png"));
+    let (s, t) = (prepare(&spec, &si, "s").unwrap(), prepare(&spec, &ti, "t").unwrap());
+    let sr = prepare_refinement(&spec, &si, "s").unwrap().unwrap();
+    let tr = prepare_refinement(&spec, &ti, "t").unwrap().unwrap();
+    assert_eq!((s.width, s.height, sr.width, sr.height), (128, 96, 320, 240));
+    let q: Vec<[usize; 2]> = (0..70).map(|i| [(i * 37 + 5) % s.width, (i * 23 + 3) % s.height]).collect();
+    let (mut rs, mut rt) = (sam.encode(&tensor(&s)).unwrap(), sam.encode(&tensor(&t)).unwrap());
+    sam.refine_from(&mut rs, &tensor(&sr)).unwrap();
+    sam.refine_from(&mut rt, &tensor(&tr)).unwrap();
+    let ro = sam.match_batch(&rs, &rt, &q, None).unwrap();
+    let wm: Vec<Vec<f32>> = ro.window_maps.as_ref().unwrap().to_vec2().unwrap();
+    assert_eq!(wm[0].len(), 27 * 27);
+    for isa in Isa::available() {
+        let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, direct_conv: false }).unwrap();
+        let mut ws = eng.workspace();
+        let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
+        for (p, r, e) in [(&s, &sr, &mut es), (&t, &tr, &mut et)] {
+            eng.encode_backbone(p, &mut ws, e).unwrap();
+            eng.encode_refinement_from(r, &mut ws, e).unwrap();
+        }
+        let mut out = BatchMatches::default();
+        eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
+        let (mut same, mut fractional) = (0, 0);
+        for i in 0..q.len() {
+            if out.cells[i] != ro.cells[i] {
+                continue;
+            }
+            let (er, rr) = (out.refined[i], ro.refined[i]);
+            fractional += (er[0].fract() != 0.0 || er[1].fract() != 0.0) as usize;
+            if er == rr {
+                same += 1;
+            } else {
+                let mut sorted = wm[i].clone();
+                sorted.sort_by(|a, b| b.partial_cmp(a).unwrap());
+                assert!(sorted[0] - sorted[1] < WINDOW_TIE, "{isa:?} query {i}: refined {er:?} vs {rr:?}");
+            }
+        }
+        eprintln!("{isa:?}: {same}/{} refined matches identical, {fractional} between network pixels", q.len());
+        assert!(same * 10 >= q.len() * 8, "{isa:?}: only {same} identical");
+        assert!(fractional * 2 >= same, "{isa:?}: the finer features were not used");
+        // A refinement input smaller than the network input is a typed error.
+        assert!(eng.encode_refinement_from(&prepare(&common::tiny_spec(64), &si, "s").unwrap(), &mut ws, &mut es).is_err());
     }
 }
 

@@ -1,12 +1,12 @@
 //! The shipped default model: its bytes match the recorded sha256, it is the model
 //! compiled into the binary, and it loads into both the candle reference and the engine
-//! with the same matches on a real pair.
+//! with the same coarse and refined matches on a real pair.
 
 mod common;
 
 use candle_core::{Device, Tensor};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::pipeline::{default_model, load_image, prepare};
+use sam_runtime::pipeline::{default_model, load_image, prepare, prepare_refinement};
 use sam_runtime::reference::{self, Sam};
 use sam_runtime::weights::Weights;
 use sha2::{Digest, Sha256};
@@ -32,26 +32,40 @@ fn shipped_weights_match_their_sha256_and_are_embedded() {
 fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
     let (spec, bytes) = default_model().expect("the default model is compiled in");
     let w = Weights::from_bytes(&spec, bytes).unwrap();
+    // As the matcher runs it: the refinement on its own finer input (480x360, 1.5x).
     let img = |f: &str| {
         let i = load_image(common::data_dir().join(f)).unwrap().crop_imm(150, 100, 480, 360);
-        prepare(&spec, &i, f).unwrap()
+        (prepare(&spec, &i, f).unwrap(), prepare_refinement(&spec, &i, f).unwrap().expect("sam-tiny refines finer"))
     };
-    let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let ((s, sr), (t, tr)) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
     let q: Vec<[usize; 2]> = (0..s.height).step_by(24).flat_map(|y| (0..s.width).step_by(24).map(move |x| [x, y])).take(spec.latent.queries).collect();
     let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), &spec).unwrap();
     let tensor = |p: &sam_runtime::pipeline::Prepared| Tensor::from_slice(&p.data, (1, p.channels, p.height, p.width), &Device::Cpu).unwrap();
-    let (_, _, ro) = sam.forward(&tensor(&s), &tensor(&t), &q).unwrap();
+    let (mut rs, mut rt) = (sam.encode(&tensor(&s)).unwrap(), sam.encode(&tensor(&t)).unwrap());
+    sam.refine_from(&mut rs, &tensor(&sr)).unwrap();
+    sam.refine_from(&mut rt, &tensor(&tr)).unwrap();
+    let ro = sam.match_batch(&rs, &rt, &q, None).unwrap();
     let eng = Engine::<f32>::new(&spec, &w, &EngineOptions::default()).unwrap();
     let mut ws = eng.workspace();
     let (mut es, mut et, mut out) = (EncodedImage::default(), EncodedImage::default(), BatchMatches::default());
-    eng.encode(&s, &mut ws, &mut es).unwrap();
-    eng.encode(&t, &mut ws, &mut et).unwrap();
+    for (p, r, e) in [(&s, &sr, &mut es), (&t, &tr, &mut et)] {
+        eng.encode_backbone(p, &mut ws, e).unwrap();
+        eng.encode_refinement_from(r, &mut ws, e).unwrap();
+    }
     eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
     let maps: Vec<Vec<f32>> = ro.maps.to_vec2().unwrap();
-    let mut same = 0;
+    let windows: Vec<Vec<f32>> = ro.window_maps.as_ref().unwrap().to_vec2().unwrap();
+    let (mut same, mut refined_same) = (0, 0);
     for i in 0..q.len() {
         if out.cells[i] == ro.cells[i] {
             same += 1;
+            if out.refined[i] == ro.refined[i] {
+                refined_same += 1;
+            } else {
+                let mut w = windows[i].clone();
+                w.sort_by(|a, b| b.partial_cmp(a).unwrap());
+                assert!(w[0] - w[1] < common::tolerances::WINDOW_TIE, "query {i}: refined {:?} vs {:?}", out.refined[i], ro.refined[i]);
+            }
             continue;
         }
         // Only near-ties may differ.
@@ -59,4 +73,5 @@ fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
         assert!(row[ro.cells[i]] - row[out.cells[i]] < common::tolerances::MAP_ABS, "query {i}");
     }
     assert!(same * 100 >= q.len() * 98, "{same} of {} coarse matches agree", q.len());
+    assert!(refined_same * 100 >= same * 98, "{refined_same} of {same} refined matches agree");
 }

@@ -47,6 +47,7 @@ fn broken_specs_name_the_field() {
         ("kernel = 7", "kernel = 4", "backbone.stages.0.kernel"),
         ("[latent]\n", "[latent]\nbogus_key = 3\n", "bogus_key"),
         ("scale = 0.0625", "scale = -1.0", "head.scale"),
+        ("window = 11", "window = 11\nlonger_side = 320", "refinement.longer_side"),
     ];
     for (from, to, field) in cases {
         let msg = rejected_field(&edit(from, to));
@@ -143,4 +144,33 @@ fn input_size_errors_are_typed() {
     let mut big = s.clone();
     big.input.longer_side = 8192;
     assert!(big.input_size(8192, 8192).is_err(), "too large");
+}
+
+#[test]
+fn refinement_input_sizes_follow_the_rule() {
+    // sam-tiny refines on its own input of longer side up to 1024 (network: 320).
+    let t = Spec::shipped("sam-tiny").unwrap();
+    let size = |w, h| t.refinement_size(w, h).unwrap().map(|s| (s.width, s.height));
+    assert_eq!(t.input_size(800, 640).map(|s| (s.width, s.height)), Ok((320, 256)));
+    assert_eq!(size(800, 640), Some((800, 640)), "the original itself: never past it");
+    assert_eq!(size(2048, 1536), Some((1024, 768)), "capped at 1024");
+    assert_eq!(size(850, 681), Some((848, 680)), "sides floored to a multiple of 8");
+    assert_eq!(size(320, 240), None, "no finer than the network input: none of its own");
+    assert_eq!(size(200, 100), None, "never under the network input (320x160 upsampled)");
+    // Shrunk to fit max_pixels: 1024x768 is 786,432 pixels.
+    let mut small = t.clone();
+    small.input.max_pixels = 500_000;
+    let s = small.refinement_size(2048, 1536).unwrap().unwrap();
+    assert!(s.width * s.height <= 500_000 && s.width >= 320 && s.width % 8 == 0, "{s:?}");
+    assert!(s.width * s.height > 500_000 * 3 / 4, "{s:?}: shrunk more than needed");
+    // Without the field, or without refinement, there is none.
+    let mut off = t.clone();
+    off.refinement.longer_side = None;
+    assert_eq!(off.refinement_size(800, 640), Ok(None));
+    off.refinement.longer_side = Some(1024);
+    off.refinement.enabled = false;
+    assert_eq!(off.refinement_size(800, 640), Ok(None));
+    // The window keeps its reach in network pixels: 11 at 1x, radius 5 x 2.5 = 12.5 -> 13.
+    assert_eq!((t.refinement_window(1.0), t.refinement_window(2.0), t.refinement_window(2.5)), (11, 21, 27));
+    assert_eq!(t.refinement_window(0.5), 11, "never smaller");
 }

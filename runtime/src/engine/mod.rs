@@ -120,8 +120,11 @@ pub struct EncodedImage<E = f32> {
     pub height: usize,
     /// `[T × D]` tokens, T = (height/4)·(width/4), row-major over the grid.
     pub tokens: Buf<E>,
-    /// `[height·width × F]` refinement features (empty without refinement).
+    /// `[refine_height·refine_width × F]` refinement features (empty without refinement),
+    /// at the network input's size or, with a refinement input of its own, at that one's.
     pub refine: Buf<E>,
+    pub refine_width: usize,
+    pub refine_height: usize,
     target_ready: bool,
     in_kp: Buf<E>,
     in_vp: Buf<E>,
@@ -165,6 +168,9 @@ pub struct Workspace<E = f32> {
     tq: Buf<E>,
     hp: Buf<E>,
     best: Vec<(usize, f32)>,
+    /// Queries and coarse matches scaled to a finer refinement input.
+    fine_q: Vec<[usize; 2]>,
+    fine_c: Vec<[f32; 2]>,
     attn: PerThread<AttnScratch>,
     conv: PerThread<Buf<f32>>,
     mlp: PerThread<Buf<f32>>,
@@ -304,6 +310,8 @@ impl<E: Elem> Engine<E> {
             tq: Buf::new(),
             hp: Buf::new(),
             best: vec![],
+            fine_q: vec![],
+            fine_c: vec![],
             attn: PerThread::new(n, || AttnScratch::new(dh)),
             conv: PerThread::new(n, || Buf::zeroed(conv)),
             mlp: PerThread::new(n, || Buf::zeroed(ROWS * (f + d))),
@@ -403,7 +411,36 @@ impl<E: Elem> Engine<E> {
             let fc = self.spec.refinement.fpn_channels;
             out.refine.ensure(w * h * fc);
             self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
+            (out.refine_width, out.refine_height) = (w, h);
         }
+    }
+
+    /// The refinement features from an input of their own (the same image prepared at the
+    /// refinement's size, [`Spec::refinement_size`]), after `encode_backbone` of its
+    /// network input: refined matches are then found at that resolution.
+    pub fn encode_refinement_from(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
+        let Some((cnn, laterals)) = &self.model.refinement else { return Ok(()) };
+        let (w, h, c) = (img.width, img.height, img.channels);
+        let div = self.spec.input.divisible_by;
+        if c != self.spec.input.color.channels() || w % div != 0 || h % div != 0 || w * h > self.spec.input.max_pixels || w < out.width || h < out.height || img.data.len() != w * h * c {
+            return Err(EngineError::Input {
+                width: w,
+                height: h,
+                channels: c,
+                why: format!("a refinement input needs sides divisible by {div}, at least the network input's, at most {} pixels", self.spec.input.max_pixels),
+            });
+        }
+        ws.img.ensure(w * h * c);
+        for (i, px) in ws.img[..w * h * c].chunks_exact_mut(c).enumerate() {
+            for (ch, v) in px.iter_mut().enumerate() {
+                *v = img.data[ch * w * h + i];
+            }
+        }
+        let fc = self.spec.refinement.fpn_channels;
+        out.refine.ensure(w * h * fc);
+        self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
+        (out.refine_width, out.refine_height) = (w, h);
+        Ok(())
     }
 
     /// Runs a CNN on `ws.img`; the last stage's output ends in `ws.cnn[0]`. With an FPN,
@@ -649,8 +686,26 @@ impl<E: Elem> Engine<E> {
         }
         if self.model.refinement.is_some() {
             out.refined.resize(lq, [0.0; 2]);
-            ops::refine(k, th, &source.refine, &target.refine, source.width, target.width, target.height,
-                s.refinement.fpn_channels, s.refinement.window, queries, &out.coarse, &mut out.refined, &ws.stage);
+            if source.refine_width == source.width && target.refine_width == target.width {
+                ops::refine(k, th, &source.refine, &target.refine, source.width, target.width, target.height,
+                    s.refinement.fpn_channels, s.refinement.window, queries, &out.coarse, &mut out.refined, &ws.stage);
+            } else {
+                // Finer refinement features: queries and coarse matches scaled to them
+                // (x · scale both ways, as `to_original`), the result scaled back.
+                let ratio = |e: &EncodedImage<E>| (e.refine_width as f32 / e.width as f32, e.refine_height as f32 / e.height as f32);
+                let ((sx, sy), (tx, ty)) = (ratio(source), ratio(target));
+                ws.fine_q.clear();
+                ws.fine_q.extend(queries.iter().map(|&[x, y]| {
+                    [((x as f32 * sx).round() as usize).min(source.refine_width - 1), ((y as f32 * sy).round() as usize).min(source.refine_height - 1)]
+                }));
+                ws.fine_c.clear();
+                ws.fine_c.extend(out.coarse.iter().map(|&[x, y]| [x * tx, y * ty]));
+                ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
+                    s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut out.refined, &ws.stage);
+                for r in &mut out.refined {
+                    *r = [r[0] / tx, r[1] / ty];
+                }
+            }
         } else {
             out.refined.extend_from_slice(&out.coarse);
         }

@@ -8,7 +8,7 @@
 use image::DynamicImage;
 use sam_spec::Spec;
 
-use super::preprocess::{prepare, ImageError, Prepared};
+use super::preprocess::{prepare, prepare_refinement, ImageError, Prepared};
 use crate::engine::{BatchMatches, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
 use crate::kernels::Elem;
 use crate::weights::{SplitMix, Weights, WeightsError};
@@ -148,8 +148,14 @@ impl<E: Elem> Matcher<E> {
                 return Err(MatchError::QueryOutside { index, x, y, width: sw, height: sh });
             }
         }
-        self.engine.encode(&ps, &mut self.ws, &mut self.src)?;
-        self.engine.encode(&pt, &mut self.ws, &mut self.tgt)?;
+        let (rs, rt) = (prepare_refinement(&spec, source, "source")?, prepare_refinement(&spec, target, "target")?);
+        for (p, r, enc) in [(&ps, &rs, &mut self.src), (&pt, &rt, &mut self.tgt)] {
+            self.engine.encode_backbone(p, &mut self.ws, enc)?;
+            match r {
+                Some(r) => self.engine.encode_refinement_from(r, &mut self.ws, enc)?,
+                None => self.engine.encode_refinement(&mut self.ws, enc),
+            }
+        }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
         let fwd = self.run(&net, false)?;
         let mut matches: Vec<Match> = queries

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use image::{imageops::FilterType, DynamicImage};
-use sam_spec::{Color, SizeError, Spec};
+use sam_spec::{Color, InputSize, SizeError, Spec};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {
@@ -49,10 +49,23 @@ pub struct Prepared {
 /// Resize (bilinear, antialiased when shrinking) and normalise an image for a spec.
 /// `name` only labels errors.
 pub fn prepare(spec: &Spec, img: &DynamicImage, name: &str) -> Result<Prepared, ImageError> {
-    let (w0, h0) = (img.width() as usize, img.height() as usize);
     let size = spec
-        .input_size(w0, h0)
+        .input_size(img.width() as usize, img.height() as usize)
         .map_err(|source| ImageError::Size { path: name.to_string(), source })?;
+    Ok(prepare_at(spec, img, size))
+}
+
+/// The refinement's own input (see `Refinement::longer_side`), if the spec gives it one.
+pub fn prepare_refinement(spec: &Spec, img: &DynamicImage, name: &str) -> Result<Option<Prepared>, ImageError> {
+    let size = spec
+        .refinement_size(img.width() as usize, img.height() as usize)
+        .map_err(|source| ImageError::Size { path: name.to_string(), source })?;
+    Ok(size.map(|s| prepare_at(spec, img, s)))
+}
+
+/// [`prepare`] at a given size.
+pub fn prepare_at(spec: &Spec, img: &DynamicImage, size: InputSize) -> Prepared {
+    let (w0, h0) = (img.width() as usize, img.height() as usize);
     let (w, h) = (size.width, size.height);
     let inp = &spec.input;
     let planes: Vec<Vec<u8>> = match inp.color {
@@ -71,12 +84,12 @@ pub fn prepare(spec: &Spec, img: &DynamicImage, name: &str) -> Result<Prepared, 
         let (mean, std) = (inp.mean[c], inp.std[c]);
         data.extend(plane.iter().map(|&p| ((p as f64 * inp.scale - mean) / std) as f32));
     }
-    Ok(Prepared {
+    Prepared {
         data,
         channels: planes.len(),
         width: w,
         height: h,
         scale_x: w0 as f64 / w as f64,
         scale_y: h0 as f64 / h as f64,
-    })
+    }
 }

@@ -174,7 +174,8 @@ pub struct Encoded {
     pub positional: Tensor,
     /// Tokens `[h·w, D]`: `[visual | positional]`, or their sum in the add layout.
     pub tokens: Tensor,
-    /// Refinement features `[1, F, height, width]` (when the spec refines).
+    /// Refinement features `[1, F, height, width]` (when the spec refines), or at the
+    /// refinement input's own size after [`Sam::refine_from`].
     pub refinement: Option<Tensor>,
 }
 
@@ -241,11 +242,23 @@ impl Refiner {
         queries: &[[usize; 2]],
         coarse: &[[f32; 2]],
     ) -> Result<(Tensor, Vec<[f32; 2]>)> {
+        self.refine_window(source, target, queries, coarse, self.window)
+    }
+
+    /// [`refine`](Self::refine) with a window of another side (odd).
+    pub fn refine_window(
+        &self,
+        source: &Tensor,
+        target: &Tensor,
+        queries: &[[usize; 2]],
+        coarse: &[[f32; 2]],
+        window: usize,
+    ) -> Result<(Tensor, Vec<[f32; 2]>)> {
         let (_, f, h, w) = target.dims4()?;
         let flat = |t: &Tensor| -> Result<Tensor> { t.reshape((f, h * w))?.t()?.contiguous() };
         let (src, tgt) = (flat(source)?, flat(target)?);
-        let r = (self.window / 2) as isize;
-        let ww = self.window * self.window;
+        let r = (window / 2) as isize;
+        let ww = window * window;
         let mut idx = Vec::with_capacity(queries.len() * ww);
         let mut mask = Vec::with_capacity(queries.len() * ww);
         for &c in coarse {
@@ -274,7 +287,7 @@ impl Refiner {
             .zip(coarse)
             .map(|(&b, &c)| {
                 let [cx, cy] = window_centre(c, w, h);
-                let (dy, dx) = ((b as usize / self.window) as isize - r, (b as usize % self.window) as isize - r);
+                let (dy, dx) = ((b as usize / window) as isize - r, (b as usize % window) as isize - r);
                 [(cx as isize + dx) as f32, (cy as isize + dy) as f32]
             })
             .collect();
@@ -356,6 +369,19 @@ impl Sam {
         Ok(Encoded { width, height, features, positional, tokens, refinement })
     }
 
+    /// Replaces an encoding's refinement features with those of `image`, the same
+    /// picture prepared at the refinement's own size (`Spec::refinement_size`).
+    pub fn refine_from(&self, enc: &mut Encoded, image: &Tensor) -> Result<()> {
+        let (_, _, height, width) = image.dims4()?;
+        if height < enc.height || width < enc.width || height % self.spec.input.divisible_by != 0 || width % self.spec.input.divisible_by != 0 {
+            bail!("refinement input {width}x{height} is smaller than the network input {}x{} or not divisible", enc.width, enc.height);
+        }
+        if let Some(r) = &self.refiner {
+            enc.refinement = Some(r.features(image, Mode::Eval)?);
+        }
+        Ok(())
+    }
+
     /// Source descriptors at query pixels `(x, y)` (network input pixels, integers).
     pub fn descriptors(&self, source: &Encoded, queries: &[[usize; 2]]) -> Result<Tensor> {
         let (_, w) = source.grid();
@@ -390,8 +416,24 @@ impl Sam {
         let coarse: Vec<[f32; 2]> = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
         let (window_maps, refined) = match (&self.refiner, &source.refinement, &target.refinement) {
             (Some(r), Some(fs), Some(ft)) => {
-                let (m, p) = r.refine(fs, ft, queries, &coarse)?;
-                (Some(m), p)
+                let (_, _, sh, sw) = fs.dims4()?;
+                let (_, _, th, tw) = ft.dims4()?;
+                if (sw, sh, tw, th) == (source.width, source.height, target.width, target.height) {
+                    let (m, p) = r.refine(fs, ft, queries, &coarse)?;
+                    (Some(m), p)
+                } else {
+                    // Finer features of their own (`refine_from`): queries and coarse
+                    // matches scaled to them, the refined matches scaled back.
+                    let (rx, ry) = (sw as f32 / source.width as f32, sh as f32 / source.height as f32);
+                    let (tx, ty) = (tw as f32 / target.width as f32, th as f32 / target.height as f32);
+                    let q: Vec<[usize; 2]> = queries
+                        .iter()
+                        .map(|&[x, y]| [((x as f32 * rx).round() as usize).min(sw - 1), ((y as f32 * ry).round() as usize).min(sh - 1)])
+                        .collect();
+                    let c: Vec<[f32; 2]> = coarse.iter().map(|&[x, y]| [x * tx, y * ty]).collect();
+                    let (m, p) = r.refine_window(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
+                    (Some(m), p.into_iter().map(|[x, y]| [x / tx, y / ty]).collect())
+                }
             }
             _ => (None, coarse.clone()),
         };
