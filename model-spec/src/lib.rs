@@ -265,7 +265,7 @@ impl Spec {
             stride *= s.stride();
             f += 2 * 2 * (w / stride) * (h / stride) * s.channels() * self.refinement.fpn_channels;
         }
-        f + 2 * queries * win * win * self.refinement.fpn_channels
+        f + 2 * queries * self.refinement.candidates * win * win * self.refinement.fpn_channels
     }
 
     /// A multi-line human summary: stages, token sizes, parameters.
@@ -503,6 +503,10 @@ impl Validator {
                 self.err("refinement.fpn_channels", "must be positive");
             }
             self.positive_finite("refinement.scale", r.scale);
+            if !(1..=7).contains(&r.candidates) {
+                // The engine's one-pass selection keeps 9(k-1)+1 <= 64 cells.
+                self.err("refinement.candidates", format!("must be 1 to 7, got {}", r.candidates));
+            }
             if let Some(side) = r.longer_side {
                 if side < s.input.longer_side {
                     self.err("refinement.longer_side", format!("must be at least input.longer_side ({}), got {side}", s.input.longer_side));

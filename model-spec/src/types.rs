@@ -215,4 +215,14 @@ pub struct Refinement {
     /// window then grows with the ratio, keeping its reach in network pixels.
     #[serde(default)]
     pub longer_side: Option<usize>,
+    /// Refine the correspondence map's best `candidates` cells (greedy, none beside another
+    /// taken) and keep the one with the highest map logit + refinement logit (the window's
+    /// best score × `scale`): not in the paper, which refines the argmax alone (1, the
+    /// default). At most 7.
+    #[serde(default = "one")]
+    pub candidates: usize,
+}
+
+fn one() -> usize {
+    1
 }

@@ -38,7 +38,9 @@ fn no_allocation_after_the_first_call() {
 }
 
 fn steady_state<E: sam_runtime::kernels::Elem>() {
-    let spec = common::tiny_spec(192);
+    let mut spec = common::tiny_spec(192);
+    // Re-ranking several refinement candidates too (its maps and candidate lists).
+    spec.refinement.candidates = 3;
     let w = weights::init(&spec, 2);
     let load = |rel: &str| {
         let img = load_image(common::data_dir().join(rel)).unwrap().crop_imm(100, 100, 320, 240);

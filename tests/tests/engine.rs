@@ -6,7 +6,7 @@
 mod common;
 
 use candle_core::{Device, Tensor};
-use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
+use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions, Workspace};
 use sam_runtime::kernels::{Buf, Isa};
 use sam_runtime::pipeline::{load_image, prepare, prepare_refinement, Prepared};
 use sam_runtime::reference::{self, Sam};
@@ -124,6 +124,17 @@ fn an_own_refinement_cnn_without_a_full_resolution_stage_matches_the_reference()
     }
 }
 
+/// An image's encoding as the matcher makes it: the refinement on its own input if given.
+fn encode_as_matcher(eng: &Engine<f32>, ws: &mut Workspace<f32>, p: &Prepared, fine: Option<&Prepared>) -> EncodedImage {
+    let mut e = EncodedImage::default();
+    eng.encode_backbone(p, ws, &mut e).unwrap();
+    match fine {
+        Some(r) => eng.encode_refinement_from(r, ws, &mut e).unwrap(),
+        None => eng.encode_refinement(ws, &mut e),
+    }
+    e
+}
+
 #[test]
 fn a_finer_refinement_input_matches_the_reference() {
     // Network input 128x96, refinement input 320x240 (2.5x: a window of 27, fractional
@@ -148,11 +159,7 @@ fn a_finer_refinement_input_matches_the_reference() {
     for isa in Isa::available() {
         let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, direct_conv: false }).unwrap();
         let mut ws = eng.workspace();
-        let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
-        for (p, r, e) in [(&s, &sr, &mut es), (&t, &tr, &mut et)] {
-            eng.encode_backbone(p, &mut ws, e).unwrap();
-            eng.encode_refinement_from(r, &mut ws, e).unwrap();
-        }
+        let (es, mut et) = (encode_as_matcher(&eng, &mut ws, &s, Some(&sr)), encode_as_matcher(&eng, &mut ws, &t, Some(&tr)));
         let mut out = BatchMatches::default();
         eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
         let (mut same, mut fractional) = (0, 0);
@@ -174,7 +181,89 @@ fn a_finer_refinement_input_matches_the_reference() {
         assert!(same * 10 >= q.len() * 8, "{isa:?}: only {same} identical");
         assert!(fractional * 2 >= same, "{isa:?}: the finer features were not used");
         // A refinement input smaller than the network input is a typed error.
-        assert!(eng.encode_refinement_from(&prepare(&common::tiny_spec(64), &si, "s").unwrap(), &mut ws, &mut es).is_err());
+        assert!(eng.encode_refinement_from(&prepare(&common::tiny_spec(64), &si, "s").unwrap(), &mut ws, &mut es.clone()).is_err());
+    }
+}
+
+#[test]
+fn top_cells_take_the_best_cells_none_beside_another() {
+    // A 4 x 5 grid: 9.0 at (1, 1) suppresses its eight neighbours (8.x); then 7.0 at (3, 4),
+    // then the tie of 5.0 at (0, 3) and (3, 0): the lower index first.
+    let mut map = vec![0.0f32; 20];
+    let at = |r: usize, c: usize| r * 5 + c;
+    map[at(1, 1)] = 9.0;
+    for (r, c) in [(0, 0), (0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1), (2, 2)] {
+        map[at(r, c)] = 8.0 + (r * 3 + c) as f32 * 0.01;
+    }
+    map[at(3, 4)] = 7.0;
+    map[at(0, 3)] = 5.0;
+    map[at(3, 0)] = 5.0;
+    let mut out = vec![99];
+    sam_runtime::engine::ops::top_cells(&map, 4, 5, 4, &mut out);
+    assert_eq!(out, vec![99, at(1, 1), at(3, 4), at(0, 3), at(3, 0)], "appended after what was there");
+    // More than the grid holds (k = 7): stops when every cell is taken or beside one.
+    let mut all = Vec::new();
+    sam_runtime::engine::ops::top_cells(&map, 4, 5, 7, &mut all);
+    assert!(all.len() < 7 && all.len() >= 4, "{all:?}");
+    // Against a plain greedy over the fully sorted map, on random maps with ties.
+    let mut rng = sam_runtime::weights::SplitMix::new(3);
+    for trial in 0..200 {
+        let (gh, gw, k) = (1 + trial % 9, 1 + trial % 13, 1 + trial % 7);
+        let m: Vec<f32> = (0..gh * gw).map(|_| (rng.next_u64() % 6) as f32).collect();
+        let mut order: Vec<usize> = (0..gh * gw).collect();
+        order.sort_by(|&a, &b| m[b].total_cmp(&m[a]));
+        let mut want: Vec<usize> = Vec::new();
+        for c in order {
+            if want.len() < k && !want.iter().any(|&o| (o / gw).abs_diff(c / gw) <= 1 && (o % gw).abs_diff(c % gw) <= 1) {
+                want.push(c);
+            }
+        }
+        let mut got = Vec::new();
+        sam_runtime::engine::ops::top_cells(&m, gh, gw, k, &mut got);
+        assert_eq!(got, want, "{gh}x{gw}, k {k}");
+    }
+}
+
+#[test]
+fn reranked_candidates_match_the_reference() {
+    // refinement.candidates = 5, on the network input and on a finer one (2.5x).
+    for longer in [None, Some(1024)] {
+        let mut spec = common::tiny_spec(128);
+        spec.refinement.longer_side = longer;
+        spec.refinement.candidates = 5;
+        spec.validate().unwrap();
+        let w = weights::init(&spec, 9);
+        let sam = Sam::new(reference::var_builder(&w, &Device::Cpu).unwrap(), &spec).unwrap();
+        let img = |rel: &str| load_image(common::data_dir().join(rel)).unwrap().crop_imm(300, 200, 320, 240);
+        let (si, ti) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+        let (s, t) = (prepare(&spec, &si, "s").unwrap(), prepare(&spec, &ti, "t").unwrap());
+        let fine = |i| prepare_refinement(&spec, i, "x").unwrap();
+        let (sr, tr) = (fine(&si), fine(&ti));
+        let q: Vec<[usize; 2]> = (0..90).map(|i| [(i * 37 + 5) % s.width, (i * 23 + 3) % s.height]).collect();
+        let (mut rs, mut rt) = (sam.encode(&tensor(&s)).unwrap(), sam.encode(&tensor(&t)).unwrap());
+        if let (Some(a), Some(b)) = (&sr, &tr) {
+            sam.refine_from(&mut rs, &tensor(a)).unwrap();
+            sam.refine_from(&mut rt, &tensor(b)).unwrap();
+        }
+        let ro = sam.match_batch(&rs, &rt, &q, None).unwrap();
+        let argmax: Vec<u32> = ro.maps.argmax(candle_core::D::Minus1).unwrap().to_vec1().unwrap();
+        let moved = (0..q.len()).filter(|&i| ro.cells[i] != argmax[i] as usize).count();
+        for isa in Isa::available() {
+            let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, direct_conv: false }).unwrap();
+            let mut ws = eng.workspace();
+            let (es, mut et) = (encode_as_matcher(&eng, &mut ws, &s, sr.as_ref()), encode_as_matcher(&eng, &mut ws, &t, tr.as_ref()));
+            let mut out = BatchMatches::default();
+            eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
+            let same = (0..q.len()).filter(|&i| out.cells[i] == ro.cells[i] && out.refined[i] == ro.refined[i]).count();
+            eprintln!("{isa:?} finer {longer:?}: {same}/{} identical, {moved} moved off the argmax by the re-ranking", q.len());
+            assert!(same * 100 >= q.len() * 95, "{isa:?}: only {same} identical");
+            // Maps asked for or not, the same matches.
+            let mut maps = vec![0.0; q.len() * et.tokens_len()];
+            let mut again = BatchMatches::default();
+            eng.match_batch(&mut ws, &es, &mut et, &q, &mut again, Some(&mut maps)).unwrap();
+            assert_eq!(again, out);
+        }
+        assert!(moved > 0, "the re-ranking never chose another cell: not exercised");
     }
 }
 

@@ -48,6 +48,8 @@ fn broken_specs_name_the_field() {
         ("[latent]\n", "[latent]\nbogus_key = 3\n", "bogus_key"),
         ("scale = 0.0625", "scale = -1.0", "head.scale"),
         ("window = 11", "window = 11\nlonger_side = 320", "refinement.longer_side"),
+        ("window = 11", "window = 11\ncandidates = 0", "refinement.candidates"),
+        ("window = 11", "window = 11\ncandidates = 8", "refinement.candidates"),
     ];
     for (from, to, field) in cases {
         let msg = rejected_field(&edit(from, to));

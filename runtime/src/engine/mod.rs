@@ -168,9 +168,15 @@ pub struct Workspace<E = f32> {
     tq: Buf<E>,
     hp: Buf<E>,
     best: Vec<(usize, f32)>,
-    /// Queries and coarse matches scaled to a finer refinement input.
+    /// Refinement candidates (target cells, per query in turn), their queries and
+    /// centres scaled to the refinement input, their refined matches and window scores.
+    cand: Vec<usize>,
     fine_q: Vec<[usize; 2]>,
     fine_c: Vec<[f32; 2]>,
+    fine_r: Vec<[f32; 2]>,
+    fine_s: Vec<f32>,
+    /// Correspondence maps when re-ranking needs them and the caller asked for none.
+    maps: Buf<f32>,
     attn: PerThread<AttnScratch>,
     conv: PerThread<Buf<f32>>,
     mlp: PerThread<Buf<f32>>,
@@ -310,8 +316,12 @@ impl<E: Elem> Engine<E> {
             tq: Buf::new(),
             hp: Buf::new(),
             best: vec![],
+            cand: vec![],
             fine_q: vec![],
             fine_c: vec![],
+            fine_r: vec![],
+            fine_s: vec![],
+            maps: Buf::default(),
             attn: PerThread::new(n, || AttnScratch::new(dh)),
             conv: PerThread::new(n, || Buf::zeroed(conv)),
             mlp: PerThread::new(n, || Buf::zeroed(ROWS * (f + d))),
@@ -676,7 +686,19 @@ impl<E: Elem> Engine<E> {
             ws.best.resize(lq, (0, 0.0));
         }
         let hp = Panels::new(&ws.hp, d, t, nr);
-        ops::correlate_argmax(k, th, &ws.x[m * d..], lq, d, hp, s.head.scale as f32, &mut ws.best[..lq], maps, &ws.attn);
+        // Re-ranking the map's top cells by their refinement needs the maps themselves.
+        let kc = if self.model.refinement.is_some() { s.refinement.candidates.max(1) } else { 1 };
+        let mut own = std::mem::take(&mut ws.maps);
+        let maps: Option<&mut [f32]> = match maps {
+            Some(m) => Some(m),
+            None if kc > 1 => {
+                own.ensure(lq * t);
+                Some(&mut own[..lq * t])
+            }
+            None => None,
+        };
+        let mut maps = maps;
+        ops::correlate_argmax(k, th, &ws.x[m * d..], lq, d, hp, s.head.scale as f32, &mut ws.best[..lq], maps.as_deref_mut(), &ws.attn);
         out.clear();
         let (_, tgw) = target.grid();
         for &(cell, score) in &ws.best[..lq] {
@@ -685,30 +707,60 @@ impl<E: Elem> Engine<E> {
             out.coarse.push(cell_centre(cell / tgw, cell % tgw));
         }
         if self.model.refinement.is_some() {
-            out.refined.resize(lq, [0.0; 2]);
-            if source.refine_width == source.width && target.refine_width == target.width {
-                ops::refine(k, th, &source.refine, &target.refine, source.width, target.width, target.height,
-                    s.refinement.fpn_channels, s.refinement.window, queries, &out.coarse, &mut out.refined, &ws.stage);
-            } else {
-                // Finer refinement features: queries and coarse matches scaled to them
-                // (x · scale both ways, as `to_original`), the result scaled back.
-                let ratio = |e: &EncodedImage<E>| (e.refine_width as f32 / e.width as f32, e.refine_height as f32 / e.height as f32);
-                let ((sx, sy), (tx, ty)) = (ratio(source), ratio(target));
-                ws.fine_q.clear();
-                ws.fine_q.extend(queries.iter().map(|&[x, y]| {
-                    [((x as f32 * sx).round() as usize).min(source.refine_width - 1), ((y as f32 * sy).round() as usize).min(source.refine_height - 1)]
-                }));
-                ws.fine_c.clear();
-                ws.fine_c.extend(out.coarse.iter().map(|&[x, y]| [x * tx, y * ty]));
-                ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
-                    s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut out.refined, &ws.stage);
-                for r in &mut out.refined {
-                    *r = [r[0] / tx, r[1] / ty];
+            // Refinement features may be finer than the network input: queries and
+            // candidate centres scaled to them (x · scale both ways, as `to_original`),
+            // the result scaled back (a ratio of 1 leaves every value exact).
+            let ratio = |e: &EncodedImage<E>| (e.refine_width as f32 / e.width as f32, e.refine_height as f32 / e.height as f32);
+            let ((sx, sy), (tx, ty)) = (ratio(source), ratio(target));
+            let (gh, gw) = target.grid();
+            ws.cand.clear();
+            match maps.as_deref() {
+                Some(mp) if kc > 1 => {
+                    for i in 0..lq {
+                        ops::top_cells(&mp[i * t..(i + 1) * t], gh, gw, kc, &mut ws.cand);
+                    }
                 }
+                _ => ws.cand.extend(out.cells.iter().copied()),
+            }
+            let per = ws.cand.len() / lq;
+            ws.fine_q.clear();
+            ws.fine_c.clear();
+            for (j, &cell) in ws.cand.iter().enumerate() {
+                let [x, y] = queries[j / per];
+                ws.fine_q.push([((x as f32 * sx).round() as usize).min(source.refine_width - 1), ((y as f32 * sy).round() as usize).min(source.refine_height - 1)]);
+                let [cx, cy] = cell_centre(cell / gw, cell % gw);
+                ws.fine_c.push([cx * tx, cy * ty]);
+            }
+            let nc = ws.cand.len();
+            ws.fine_r.resize(nc, [0.0; 2]);
+            ws.fine_s.resize(nc, 0.0);
+            ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
+                s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &ws.stage);
+            out.refined.resize(lq, [0.0; 2]);
+            let rs = s.refinement.scale as f32;
+            for i in 0..lq {
+                // The candidate with the highest map logit + refinement logit (first on ties).
+                let mut best = i * per;
+                if per > 1 {
+                    let mp = maps.as_deref().unwrap_or(&[]);
+                    let logit = |j: usize| mp[i * t + ws.cand[j]] + rs * ws.fine_s[j];
+                    for j in i * per + 1..(i + 1) * per {
+                        if logit(j) > logit(best) {
+                            best = j;
+                        }
+                    }
+                    let cell = ws.cand[best];
+                    out.cells[i] = cell;
+                    out.scores[i] = mp[i * t + cell];
+                    out.coarse[i] = cell_centre(cell / tgw, cell % tgw);
+                }
+                let r = ws.fine_r[best];
+                out.refined[i] = [r[0] / tx, r[1] / ty];
             }
         } else {
             out.refined.extend_from_slice(&out.coarse);
         }
+        ws.maps = own;
         Ok(())
     }
 

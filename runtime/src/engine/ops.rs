@@ -608,9 +608,44 @@ pub fn window_centre(coarse: [f32; 2], w: usize, h: usize) -> [usize; 2] {
     [c(coarse[0], w), c(coarse[1], h)]
 }
 
+/// The `k` best cells of a correspondence map over a `gh × gw` grid, greedily: each the
+/// highest not in or beside (3×3) one taken before, first on ties; appended to `out`
+/// (fewer when the grid runs out). One pass keeps the best `9(k-1)+1` cells, which hold
+/// every greedy pick: each pick takes or suppresses at most nine cells.
+pub fn top_cells(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut Vec<usize>) {
+    const KEEP: usize = 64;
+    let keep = (9 * k.saturating_sub(1) + 1).min(KEEP);
+    // Best first; on equal scores the lower index first (it was seen first).
+    let mut best = [(0f32, 0usize); KEEP];
+    let mut n = 0;
+    for (cell, &v) in map.iter().enumerate().take(gh * gw) {
+        if n == keep && v <= best[n - 1].0 {
+            continue;
+        }
+        let mut i = n.min(keep - 1);
+        while i > 0 && best[i - 1].0 < v {
+            best[i] = best[i - 1];
+            i -= 1;
+        }
+        best[i] = (v, cell);
+        n = (n + 1).min(keep);
+    }
+    let start = out.len();
+    for &(_, cell) in &best[..n] {
+        if out.len() - start == k {
+            break;
+        }
+        let (r, c) = (cell / gw, cell % gw);
+        if !out[start..].iter().any(|&o| (o / gw).abs_diff(r) <= 1 && (o % gw).abs_diff(c) <= 1) {
+            out.push(cell);
+        }
+    }
+}
+
 /// Refinement: per query, the source FPN descriptor at the query pixel against the target
 /// FPN features in the `win × win` window around the coarse match; the best (first on
-/// ties, positions outside the image skipped) is the refined match.
+/// ties, positions outside the image skipped) is the refined match, its score (the dot
+/// product) in `scores`.
 #[allow(clippy::too_many_arguments)]
 pub fn refine<E: Elem>(
     kern: &Kernels,
@@ -625,9 +660,11 @@ pub fn refine<E: Elem>(
     queries: &[[usize; 2]],
     coarse: &[[f32; 2]],
     out: &mut [[f32; 2]],
+    scores: &mut [f32],
     stage: &Stage,
 ) {
     let optr = out.as_mut_ptr() as usize;
+    let sptr = scores.as_mut_ptr() as usize;
     let r = (win / 2) as isize;
     let per = 32;
     th.run(queries.len().div_ceil(per), &|task, slot| {
@@ -657,8 +694,11 @@ pub fn refine<E: Elem>(
                     }
                 }
             }
-            // SAFETY: the task owns entries i0..i1.
-            unsafe { *(optr as *mut [f32; 2]).add(i) = best.1 };
+            // SAFETY: the task owns entries i0..i1 of both.
+            unsafe {
+                *(optr as *mut [f32; 2]).add(i) = best.1;
+                *(sptr as *mut f32).add(i) = best.0;
+            }
         }
     });
 }

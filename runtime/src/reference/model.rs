@@ -295,6 +295,24 @@ impl Refiner {
     }
 }
 
+/// The `k` highest cells of one map, none in or beside (3×3) a higher one taken before.
+fn greedy_top(row: &[f32], gh: usize, gw: usize, k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..gh * gw).collect();
+    // Stable: equal scores keep the lower index first.
+    order.sort_by(|&a, &b| row[b].total_cmp(&row[a]));
+    let mut taken: Vec<usize> = Vec::with_capacity(k);
+    for c in order {
+        if taken.len() == k {
+            break;
+        }
+        let near = |o: &usize| (o / gw).abs_diff(c / gw) <= 1 && (o % gw).abs_diff(c % gw) <= 1;
+        if !taken.iter().any(near) {
+            taken.push(c);
+        }
+    }
+    taken
+}
+
 /// The SAM matcher graph.
 #[derive(Debug, Clone)]
 pub struct Sam {
@@ -414,28 +432,52 @@ impl Sam {
             .into_iter().map(|c| c as usize).collect();
         let (_, tw) = target.grid();
         let coarse: Vec<[f32; 2]> = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
-        let (window_maps, refined) = match (&self.refiner, &source.refinement, &target.refinement) {
+        let (window_maps, refined, cells, coarse) = match (&self.refiner, &source.refinement, &target.refinement) {
             (Some(r), Some(fs), Some(ft)) => {
                 let (_, _, sh, sw) = fs.dims4()?;
-                let (_, _, th, tw) = ft.dims4()?;
-                if (sw, sh, tw, th) == (source.width, source.height, target.width, target.height) {
-                    let (m, p) = r.refine(fs, ft, queries, &coarse)?;
-                    (Some(m), p)
-                } else {
-                    // Finer features of their own (`refine_from`): queries and coarse
-                    // matches scaled to them, the refined matches scaled back.
-                    let (rx, ry) = (sw as f32 / source.width as f32, sh as f32 / source.height as f32);
-                    let (tx, ty) = (tw as f32 / target.width as f32, th as f32 / target.height as f32);
-                    let q: Vec<[usize; 2]> = queries
-                        .iter()
-                        .map(|&[x, y]| [((x as f32 * rx).round() as usize).min(sw - 1), ((y as f32 * ry).round() as usize).min(sh - 1)])
-                        .collect();
-                    let c: Vec<[f32; 2]> = coarse.iter().map(|&[x, y]| [x * tx, y * ty]).collect();
-                    let (m, p) = r.refine_window(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
-                    (Some(m), p.into_iter().map(|[x, y]| [x / tx, y / ty]).collect())
+                let (_, _, th, tw_) = ft.dims4()?;
+                // Finer features of their own (`refine_from`): queries and candidate centres
+                // scaled to them, the refined matches scaled back.
+                let (rx, ry) = (sw as f32 / source.width as f32, sh as f32 / source.height as f32);
+                let (tx, ty) = (tw_ as f32 / target.width as f32, th as f32 / target.height as f32);
+                let (gh, _) = target.grid();
+                // Candidates: the argmax, or the map's best cells with none beside another.
+                let k = self.spec.refinement.candidates;
+                let rows: Vec<Vec<f32>> = if k > 1 { maps.to_vec2()? } else { vec![] };
+                let cand: Vec<Vec<usize>> = if k > 1 { rows.iter().map(|row| greedy_top(row, gh, tw, k)).collect() } else { cells.iter().map(|&c| vec![c]).collect() };
+                let mut q = Vec::new();
+                let mut c = Vec::new();
+                for (i, cs) in cand.iter().enumerate() {
+                    let [x, y] = queries[i];
+                    for &cell in cs {
+                        q.push([((x as f32 * rx).round() as usize).min(sw - 1), ((y as f32 * ry).round() as usize).min(sh - 1)]);
+                        let [cx, cy] = cell_centre(cell / tw, cell % tw);
+                        c.push([cx * tx, cy * ty]);
+                    }
                 }
+                let (m, p) = r.refine_window(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
+                let best: Vec<f32> = m.max(D::Minus1)?.to_vec1()?;
+                // Per query, the candidate with the highest map logit + window logit.
+                let (mut pick, mut j0) = (Vec::new(), 0);
+                for (i, cs) in cand.iter().enumerate() {
+                    let mut b = j0;
+                    if k > 1 {
+                        for j in j0 + 1..j0 + cs.len() {
+                            if rows[i][cs[j - j0]] + best[j] > rows[i][cs[b - j0]] + best[b] {
+                                b = j;
+                            }
+                        }
+                    }
+                    pick.push((b, cs[b - j0]));
+                    j0 += cs.len();
+                }
+                let idx = Tensor::from_vec(pick.iter().map(|&(j, _)| j as u32).collect::<Vec<_>>(), pick.len(), m.device())?;
+                let cells: Vec<usize> = pick.iter().map(|&(_, c)| c).collect();
+                let coarse = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
+                let refined = pick.iter().map(|&(j, _)| [p[j][0] / tx, p[j][1] / ty]).collect();
+                (Some(m.index_select(&idx, 0)?), refined, cells, coarse)
             }
-            _ => (None, coarse.clone()),
+            _ => (None, coarse.clone(), cells, coarse),
         };
         Ok(Outputs { descriptors, stack, maps, cells, coarse, window_maps, refined })
     }
