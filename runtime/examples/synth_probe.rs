@@ -7,7 +7,8 @@
 //! it fails at the borders. Training photographs only.
 //! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS [SPEC]]`
 //! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model; SPEC: a spec file
-//! for them instead of sam-tiny.toml)
+//! for them instead of sam-tiny.toml; `SYNTH_QUERIES=N`: only each pair's first N of its
+//! 256 queries; `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`)
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -20,17 +21,23 @@ fn main() {
     let warp: f64 = args.get(3).map_or(1.0, |s| s.parse().unwrap());
     let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
     let shift: f64 = args.get(5).map_or(0.0, |s| s.parse().unwrap());
+    let mut opts = MatchOptions::default();
+    if let Ok(v) = std::env::var("SYNTH_FILL_BELOW") {
+        opts.fill_below = v.parse().expect("a count");
+    }
     let mut m = match args.get(6) {
         Some(w) => {
             let spec = match args.get(7) {
                 Some(f) => sam_spec::Spec::load(f).unwrap(),
                 None => sam_spec::Spec::shipped("sam-tiny").unwrap(),
             };
-            Matcher::<f32>::new(&spec, &sam_runtime::weights::Weights::load(&spec, w).unwrap(), MatchOptions::default()).unwrap()
+            Matcher::<f32>::new(&spec, &sam_runtime::weights::Weights::load(&spec, w).unwrap(), opts).unwrap()
         }
-        None => Matcher::<f32>::embedded(MatchOptions::default()).unwrap(),
+        None => Matcher::<f32>::embedded(opts).unwrap(),
     };
     let spec = m.spec().clone();
+    let env = |k: &str| std::env::var(k).ok().map(|v| v.parse::<usize>().expect("a count"));
+    let nq = env("SYNTH_QUERIES").unwrap_or(usize::MAX);
     // Errors of every query of every pair, coarse and refined (all have ground truth).
     let (mut coarse, mut refined) = (Vec::new(), Vec::new());
     // Coarse misses by where the query sits (eighths of the height, of the width): a miss is
@@ -40,7 +47,7 @@ fn main() {
         // Seeds far from training's step seeds, so these exact pairs were not trained on.
         let p = make_pair(&spec, &photos, w, h, 256, Warp { strength: warp, shift }, 0x5EED_0000_0000 + i);
         let (s, t) = (image_of(&spec, &p, &p.source), image_of(&spec, &p, &p.target));
-        let q: Vec<[f32; 2]> = p.queries.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
+        let q: Vec<[f32; 2]> = p.queries.iter().take(nq).map(|&[x, y]| [x as f32, y as f32]).collect();
         let out = m.match_points(&s, &t, &q).unwrap();
         for (mt, gt) in out.matches.iter().zip(&p.truth) {
             let err = |a: [f32; 2]| Some(((a[0] - gt[0]) as f64).hypot((a[1] - gt[1]) as f64));

@@ -36,6 +36,23 @@ fn grid_matches_equal_point_matches_and_map_back_to_original_pixels() {
 }
 
 #[test]
+fn small_batches_are_filled_with_context_queries_whose_matches_are_dropped() {
+    let spec = common::tiny_spec(256);
+    let w = weights::init(&spec, 5);
+    let with = |fill_below| Matcher::<f32>::new(&spec, &w, MatchOptions { fill_below, ..Default::default() }).unwrap();
+    let src = load_image(common::data_dir().join("homography/boat/1.png")).unwrap();
+    let tgt = load_image(common::data_dir().join("homography/boat/2.png")).unwrap();
+    let few: Vec<[f32; 2]> = (0..5).map(|i| [100.0 + 120.0 * i as f32, 90.0 + 100.0 * i as f32]).collect();
+    let (filled, alone) = (with(48).match_points(&src, &tgt, &few).unwrap(), with(0).match_points(&src, &tgt, &few).unwrap());
+    assert_eq!(filled.matches.len(), 5);
+    assert_eq!(filled, with(48).match_points(&src, &tgt, &few).unwrap(), "deterministic");
+    assert!(filled.matches.iter().zip(&alone.matches).any(|(a, b)| a.score != b.score), "the context changed nothing: not filled");
+    // A batch at or over the threshold runs as it is.
+    let many: Vec<[f32; 2]> = (0..48).map(|i| [10.0 + 17.0 * i as f32, 20.0 + 13.0 * i as f32]).collect();
+    assert_eq!(with(48).match_points(&src, &tgt, &many).unwrap(), with(0).match_points(&src, &tgt, &many).unwrap());
+}
+
+#[test]
 fn mutual_check_marks_every_match() {
     let mut m = matcher(true);
     let src = load_image(common::data_dir().join("homography/graf/1.png")).unwrap();

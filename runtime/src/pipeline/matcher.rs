@@ -61,11 +61,19 @@ pub struct MatchOptions {
     pub mutual_px: f32,
     /// Seed of the query shuffle.
     pub shuffle_seed: u64,
+    /// A batch of fewer queries than this is filled up to L with context queries at
+    /// random source pixels, whose matches are dropped: queries attend to each other, and
+    /// the matcher, trained on batches of L, matches a handful of queries alone far worse.
+    /// sam-tiny on 40 synthetic pairs of unseen photographs (`examples/synth_probe`, refined
+    /// MA@5, alone / filled): 16 queries 0.152 / 0.323, 32: 0.260 / 0.332, 64: 0.383 /
+    /// 0.342, 128: 0.479 / 0.384 (random context hurts once enough real queries are
+    /// there); 256: 0.515. 0 never fills.
+    pub fill_below: usize,
 }
 
 impl Default for MatchOptions {
     fn default() -> Self {
-        MatchOptions { engine: EngineOptions::default(), mutual: false, mutual_px: 5.0, shuffle_seed: 0 }
+        MatchOptions { engine: EngineOptions::default(), mutual: false, mutual_px: 5.0, shuffle_seed: 0, fill_below: 48 }
     }
 }
 
@@ -200,6 +208,12 @@ impl<E: Elem> Matcher<E> {
             batch.clear();
             batch.extend(chunk.iter().map(|&i| queries[i]));
             let (s, t) = if reverse { (&self.tgt, &mut self.src) } else { (&self.src, &mut self.tgt) };
+            if batch.len() < self.opts.fill_below.min(l) {
+                let mut r = SplitMix::new(self.opts.shuffle_seed ^ 0xC0_47E7);
+                while batch.len() < l {
+                    batch.push([(r.next_u64() % s.width as u64) as usize, (r.next_u64() % s.height as u64) as usize]);
+                }
+            }
             self.engine.match_batch(&mut self.ws, s, t, &batch, &mut self.out, None)?;
             for (k, &i) in chunk.iter().enumerate() {
                 res[i] = (self.out.refined[k], self.out.coarse[k], self.out.scores[k]);
