@@ -180,6 +180,15 @@ fn a_finer_refinement_input_matches_the_reference() {
         eprintln!("{isa:?}: {same}/{} refined matches identical, {fractional} between network pixels", q.len());
         assert!(same * 10 >= q.len() * 8, "{isa:?}: only {same} identical");
         assert!(fractional * 2 >= same, "{isa:?}: the finer features were not used");
+        // Matching an image whose refinement was not computed is a typed error, never
+        // the previous image's features.
+        let mut bare = EncodedImage::default();
+        eng.encode_backbone(&s, &mut ws, &mut bare).unwrap();
+        let err = eng.match_batch(&mut ws, &bare, &mut et, &q, &mut out, None).unwrap_err();
+        assert!(err.to_string().contains("no refinement features"), "{err}");
+        let mut stale = es.clone();
+        eng.encode_backbone(&t, &mut ws, &mut stale).unwrap();
+        assert!(eng.match_batch(&mut ws, &stale, &mut et, &q, &mut out, None).is_err());
         // A refinement input smaller than the network input is a typed error.
         assert!(eng.encode_refinement_from(&prepare(&common::tiny_spec(64), &si, "s").unwrap(), &mut ws, &mut es.clone()).is_err());
     }

@@ -37,6 +37,8 @@ pub enum EngineError {
     QueryOutside { x: usize, y: usize, width: usize, height: usize },
     #[error("a batch has 1 to {max} queries, got {got}")]
     BatchSize { max: usize, got: usize },
+    #[error("an image has no refinement features: encode it (encode, or encode_backbone then encode_refinement or encode_refinement_from)")]
+    NotRefined,
 }
 
 /// The kernels specialised to a spec's static sizes (generated, see `sam-codegen`), or
@@ -354,6 +356,8 @@ impl<E: Elem> Engine<E> {
         out.width = w;
         out.height = h;
         out.target_ready = false;
+        // Features of the previous image must not be refined against.
+        (out.refine_width, out.refine_height) = (0, 0);
         let (gh, gw) = out.grid();
         let t = gh * gw;
         let d = s.d_model();
@@ -602,6 +606,9 @@ impl<E: Elem> Engine<E> {
             if x >= source.width || y >= source.height {
                 return Err(EngineError::QueryOutside { x, y, width: source.width, height: source.height });
             }
+        }
+        if self.model.refinement.is_some() && (source.refine_width == 0 || target.refine_width == 0) {
+            return Err(EngineError::NotRefined);
         }
         self.prepare_target(ws, target);
         let (k, th) = (&self.kern, &self.th);
