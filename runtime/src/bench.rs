@@ -180,17 +180,11 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
         let t0 = Instant::now();
         eng.encode_backbone(&ps, &mut ws, &mut es).map_err(|e| e.to_string())?;
         let r0 = Instant::now();
-        match &rs {
-            Some(r) => eng.encode_refinement_from(r, &mut ws, &mut es).map_err(|e| e.to_string())?,
-            None => eng.encode_refinement(&mut ws, &mut es),
-        }
+        eng.encode_refinement_from(rs.as_ref(), &mut ws, &mut es).map_err(|e| e.to_string())?;
         let r1 = Instant::now();
         eng.encode_backbone(&pt, &mut ws, &mut et).map_err(|e| e.to_string())?;
         let r2 = Instant::now();
-        match &rt {
-            Some(r) => eng.encode_refinement_from(r, &mut ws, &mut et).map_err(|e| e.to_string())?,
-            None => eng.encode_refinement(&mut ws, &mut et),
-        }
+        eng.encode_refinement_from(rt.as_ref(), &mut ws, &mut et).map_err(|e| e.to_string())?;
         let t1 = Instant::now();
         eng.prepare_target(&mut ws, &mut et);
         let t2 = Instant::now();

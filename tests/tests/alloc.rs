@@ -61,7 +61,7 @@ fn steady_state<E: sam_runtime::kernels::Elem>() {
             // Refinement on finer inputs of its own (sam-tiny's longer_side).
             for (p, r, e) in [(&s, &sr, &mut *es), (&t, &tr, &mut *et)] {
                 eng.encode_backbone(p, &mut ws, e).unwrap();
-                eng.encode_refinement_from(r, &mut ws, e).unwrap();
+                eng.encode_refinement_from(Some(r), &mut ws, e).unwrap();
             }
             eng.match_batch(&mut ws, es, et, &q, out, None).unwrap();
         };

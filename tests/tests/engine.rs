@@ -128,10 +128,7 @@ fn an_own_refinement_cnn_without_a_full_resolution_stage_matches_the_reference()
 fn encode_as_matcher(eng: &Engine<f32>, ws: &mut Workspace<f32>, p: &Prepared, fine: Option<&Prepared>) -> EncodedImage {
     let mut e = EncodedImage::default();
     eng.encode_backbone(p, ws, &mut e).unwrap();
-    match fine {
-        Some(r) => eng.encode_refinement_from(r, ws, &mut e).unwrap(),
-        None => eng.encode_refinement(ws, &mut e),
-    }
+    eng.encode_refinement_from(fine, ws, &mut e).unwrap();
     e
 }
 
@@ -190,7 +187,7 @@ fn a_finer_refinement_input_matches_the_reference() {
         eng.encode_backbone(&t, &mut ws, &mut stale).unwrap();
         assert!(eng.match_batch(&mut ws, &stale, &mut et, &q, &mut out, None).is_err());
         // A refinement input smaller than the network input is a typed error.
-        assert!(eng.encode_refinement_from(&prepare(&common::tiny_spec(64), &si, "s").unwrap(), &mut ws, &mut es.clone()).is_err());
+        assert!(eng.encode_refinement_from(Some(&prepare(&common::tiny_spec(64), &si, "s").unwrap()), &mut ws, &mut es.clone()).is_err());
     }
 }
 

@@ -50,7 +50,7 @@ fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
     let (mut es, mut et, mut out) = (EncodedImage::default(), EncodedImage::default(), BatchMatches::default());
     for (p, r, e) in [(&s, &sr, &mut es), (&t, &tr, &mut et)] {
         eng.encode_backbone(p, &mut ws, e).unwrap();
-        eng.encode_refinement_from(r, &mut ws, e).unwrap();
+        eng.encode_refinement_from(Some(r), &mut ws, e).unwrap();
     }
     eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
     let maps: Vec<Vec<f32>> = ro.maps.to_vec2().unwrap();

@@ -339,19 +339,11 @@ impl<E: Elem> Engine<E> {
     }
 
     /// [`encode`](Self::encode) without the refinement features (timed on its own by
-    /// `sam bench`); [`encode_refinement`](Self::encode_refinement) adds them.
+    /// `sam bench`); [`encode_refinement_from`](Self::encode_refinement_from) adds them.
     pub fn encode_backbone(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
         let s = &self.spec;
+        self.load_input(img, ws)?;
         let (w, h, c) = (img.width, img.height, img.channels);
-        let div = s.input.divisible_by;
-        if c != s.input.color.channels() || w % div != 0 || h % div != 0 || w * h > s.input.max_pixels || w == 0 || h == 0 || img.data.len() != w * h * c {
-            return Err(EngineError::Input {
-                width: w,
-                height: h,
-                channels: c,
-                why: format!("needs {} channels, sides divisible by {div}, at most {} pixels", s.input.color.channels(), s.input.max_pixels),
-            });
-        }
         let (k, th) = (&self.kern, &self.th);
         out.width = w;
         out.height = h;
@@ -361,12 +353,6 @@ impl<E: Elem> Engine<E> {
         let (gh, gw) = out.grid();
         let t = gh * gw;
         let d = s.d_model();
-        ws.img.ensure(w * h * c);
-        for (i, px) in ws.img[..w * h * c].chunks_exact_mut(c).enumerate() {
-            for (ch, v) in px.iter_mut().enumerate() {
-                *v = img.data[ch * w * h + i];
-            }
-        }
         // Backbone → visual half of the tokens.
         out.tokens.ensure(t * d);
         let cv = s.visual_channels();
@@ -429,19 +415,38 @@ impl<E: Elem> Engine<E> {
         }
     }
 
-    /// The refinement features from an input of their own (the same image prepared at the
-    /// refinement's size, [`Spec::refinement_size`]), after `encode_backbone` of its
-    /// network input: refined matches are then found at that resolution.
-    pub fn encode_refinement_from(&self, img: &Prepared, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
-        let Some((cnn, laterals)) = &self.model.refinement else { return Ok(()) };
+    /// The refinement features after `encode_backbone`: from an input of their own where
+    /// given (the same image prepared at the refinement's size, [`Spec::refinement_size`]:
+    /// refined matches are then found at that resolution), else from the network input.
+    pub fn encode_refinement_from(&self, fine: Option<&Prepared>, ws: &mut Workspace<E>, out: &mut EncodedImage<E>) -> Result<(), EngineError> {
+        let (Some(img), Some((cnn, laterals))) = (fine, &self.model.refinement) else {
+            self.encode_refinement(ws, out);
+            return Ok(());
+        };
         let (w, h, c) = (img.width, img.height, img.channels);
-        let div = self.spec.input.divisible_by;
-        if c != self.spec.input.color.channels() || w % div != 0 || h % div != 0 || w * h > self.spec.input.max_pixels || w < out.width || h < out.height || img.data.len() != w * h * c {
+        if w < out.width || h < out.height {
+            return Err(EngineError::Input { width: w, height: h, channels: c, why: format!("a refinement input is at least the network input's {}x{}", out.width, out.height) });
+        }
+        self.load_input(img, ws)?;
+        let fc = self.spec.refinement.fpn_channels;
+        out.refine.ensure(w * h * fc);
+        self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
+        (out.refine_width, out.refine_height) = (w, h);
+        Ok(())
+    }
+
+    /// Checks a prepared image against the spec's input rule and stores it in `ws.img` as
+    /// NHWC, the layout every CNN reads.
+    fn load_input(&self, img: &Prepared, ws: &mut Workspace<E>) -> Result<(), EngineError> {
+        let inp = &self.spec.input;
+        let (w, h, c) = (img.width, img.height, img.channels);
+        let div = inp.divisible_by;
+        if c != inp.color.channels() || w % div != 0 || h % div != 0 || w * h > inp.max_pixels || w == 0 || h == 0 || img.data.len() != w * h * c {
             return Err(EngineError::Input {
                 width: w,
                 height: h,
                 channels: c,
-                why: format!("a refinement input needs sides divisible by {div}, at least the network input's, at most {} pixels", self.spec.input.max_pixels),
+                why: format!("needs {} channels, sides divisible by {div}, at most {} pixels", inp.color.channels(), inp.max_pixels),
             });
         }
         ws.img.ensure(w * h * c);
@@ -450,10 +455,6 @@ impl<E: Elem> Engine<E> {
                 *v = img.data[ch * w * h + i];
             }
         }
-        let fc = self.spec.refinement.fpn_channels;
-        out.refine.ensure(w * h * fc);
-        self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
-        (out.refine_width, out.refine_height) = (w, h);
         Ok(())
     }
 

@@ -159,10 +159,7 @@ impl<E: Elem> Matcher<E> {
         let (rs, rt) = (prepare_refinement(&spec, source, "source")?, prepare_refinement(&spec, target, "target")?);
         for (p, r, enc) in [(&ps, &rs, &mut self.src), (&pt, &rt, &mut self.tgt)] {
             self.engine.encode_backbone(p, &mut self.ws, enc)?;
-            match r {
-                Some(r) => self.engine.encode_refinement_from(r, &mut self.ws, enc)?,
-                None => self.engine.encode_refinement(&mut self.ws, enc),
-            }
+            self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
         }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
         let fwd = self.run(&net, false)?;

@@ -4,4 +4,4 @@ mod matcher;
 mod preprocess;
 
 pub use matcher::{default_model, Match, MatchError, MatchOptions, Matcher, Matches};
-pub use preprocess::{load_image, prepare, prepare_at, prepare_refinement, ImageError, Prepared};
+pub use preprocess::{load_image, prepare, prepare_refinement, ImageError, Prepared};

@@ -64,7 +64,7 @@ pub fn prepare_refinement(spec: &Spec, img: &DynamicImage, name: &str) -> Result
 }
 
 /// [`prepare`] at a given size.
-pub fn prepare_at(spec: &Spec, img: &DynamicImage, size: InputSize) -> Prepared {
+fn prepare_at(spec: &Spec, img: &DynamicImage, size: InputSize) -> Prepared {
     let (w0, h0) = (img.width() as usize, img.height() as usize);
     let (w, h) = (size.width, size.height);
     let inp = &spec.input;
