@@ -263,6 +263,15 @@ fn reranked_candidates_match_the_reference() {
             let same = (0..q.len()).filter(|&i| out.cells[i] == ro.cells[i] && out.refined[i] == ro.refined[i]).count();
             eprintln!("{isa:?} finer {longer:?}: {same}/{} identical, {moved} moved off the argmax by the re-ranking", q.len());
             assert!(same * 100 >= q.len() * 95, "{isa:?}: only {same} identical");
+            // Every candidate, in the reference's order, the kept match first.
+            assert_eq!((out.per_query, out.candidates.len()), (5, 5 * q.len()));
+            let listed = |i: usize| out.candidates[i * 5..(i + 1) * 5].iter().map(|c| (c.cell, c.refined)).collect::<Vec<_>>();
+            for i in 0..q.len() {
+                assert_eq!(listed(i)[0], (out.cells[i], out.refined[i]), "query {i}");
+            }
+            let lists = (0..q.len()).filter(|&i| listed(i) == ro.candidates[i]).count();
+            eprintln!("{isa:?} finer {longer:?}: {lists}/{} candidate lists identical", q.len());
+            assert!(lists * 100 >= q.len() * 90, "{isa:?}: only {lists} candidate lists identical");
             // Maps asked for or not, the same matches.
             let mut maps = vec![0.0; q.len() * et.tokens_len()];
             let mut again = BatchMatches::default();

@@ -231,6 +231,11 @@ fn f16_ablation_variants_agree_with_f32() {
 /// f16 against f32 on one pair, every ISA; returns the f16 / f32 memory ratios (weights,
 /// activations).
 fn agree(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u32, u32, u32, u32)) -> (f64, f64) {
+    // The map's own argmax, so that only near-ties of the map may differ (re-ranking
+    // candidates by map + window logits is checked against the reference in engine.rs).
+    let mut one = spec.clone();
+    one.refinement.candidates = 1;
+    let spec = &one;
     let w = weights::init(spec, seed);
     let s = prepared(spec, pair.0, crop);
     let t = prepared(spec, pair.1, crop);

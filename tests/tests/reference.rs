@@ -49,12 +49,16 @@ fn tiny_forward_on_a_real_pair_has_the_stated_shapes() {
     let sums = c.input_ca.as_ref().unwrap().sum(candle_core::D::Minus1).unwrap().flatten_all().unwrap();
     assert!(sums.to_vec1::<f32>().unwrap().iter().all(|s| (s - 1.0).abs() < 1e-4));
 
-    // The coarse match is the argmax cell's centre, the refined one lies in its window.
+    // The map's argmax is among the refinement candidates; the coarse match is the kept
+    // (first) candidate's cell centre, the refined one lies in its window.
     let maps = out.maps.to_vec2::<f32>().unwrap();
     let r = (win / 2) as f32 + 0.5;
     for i in 0..lq {
         let best = maps[i].iter().cloned().fold(f32::MIN, f32::max);
-        assert_eq!(maps[i][out.cells[i]], best);
+        let cand = &out.candidates[i];
+        assert_eq!(cand.len(), spec.refinement.candidates);
+        assert_eq!(cand[0], (out.cells[i], out.refined[i]));
+        assert!(cand.iter().any(|&(c, _)| maps[i][c] == best), "query {i}: the argmax is not a candidate");
         let (cr, cc) = (out.cells[i] / gw, out.cells[i] % gw);
         assert_eq!(out.coarse[i], [cc as f32 * 4.0 + 1.5, cr as f32 * 4.0 + 1.5]);
         let [x, y] = out.refined[i];

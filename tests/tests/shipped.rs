@@ -6,7 +6,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
-use sam_runtime::pipeline::{default_model, load_image, prepare, prepare_refinement};
+use sam_runtime::pipeline::{default_model, load_image, prepare, prepare_refinement, Match};
 use sam_runtime::reference::{self, Sam};
 use sam_runtime::weights::Weights;
 use sha2::{Digest, Sha256};
@@ -74,4 +74,42 @@ fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
     }
     assert!(same * 100 >= q.len() * 98, "{same} of {} coarse matches agree", q.len());
     assert!(refined_same * 100 >= same * 98, "{refined_same} of {same} refined matches agree");
+}
+
+#[test]
+fn mutual_check_keeps_the_best_candidate_that_matches_back() {
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let (spec, _) = default_model().unwrap();
+    assert_eq!(spec.refinement.candidates, 5, "the shipped spec re-ranks five candidates");
+    let with = |mutual| Matcher::<f32>::embedded(MatchOptions { mutual, ..Default::default() }).unwrap();
+    let img = |f: &str| load_image(common::data_dir().join(f)).unwrap().crop_imm(100, 80, 560, 440);
+    let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let plain = with(false).match_grid(&src, &tgt, 12).unwrap();
+    let mnn = with(true).match_grid(&src, &tgt, 12).unwrap();
+    let (mut moved, mut replaced) = (Vec::new(), Vec::new());
+    for (i, (p, m)) in plain.matches.iter().zip(&mnn.matches).enumerate() {
+        match m.mutual {
+            // No candidate matches back: the best by logit, as without the check.
+            Some(false) => assert_eq!(p, &Match { mutual: None, ..*m }, "query {i}"),
+            Some(true) if m.target != p.target => {
+                moved.push(*m);
+                replaced.push(*p);
+            }
+            Some(true) => {}
+            None => panic!("query {i} unchecked"),
+        }
+    }
+    let kept = mnn.matches.iter().filter(|m| m.mutual == Some(true)).count();
+    eprintln!("{kept} of {} mutual, {} of them a candidate other than the best", mnn.matches.len(), moved.len());
+    assert!(!moved.is_empty(), "never kept another candidate: the selection is not exercised");
+    // Independently of the check's own back pass (other batches, so not bit for bit): the
+    // kept candidates match back to their queries more often than the best-by-logit ones
+    // they replaced.
+    let n = moved.len();
+    let pts: Vec<[f32; 2]> = moved.iter().chain(&replaced).map(|m| m.target).collect();
+    let back = with(false).match_points(&tgt, &src, &pts).unwrap();
+    let near = |ms: &[Match], bs: &[Match]| ms.iter().zip(bs).filter(|(m, b)| (m.source[0] - b.target[0]).hypot(m.source[1] - b.target[1]) <= 5.0).count();
+    let (a, b) = (near(&moved, &back.matches[..n]), near(&replaced, &back.matches[n..]));
+    eprintln!("matched back within 5 px on their own: {a} of the {n} kept, {b} of the {n} replaced");
+    assert!(a > 2 * b, "kept {a}, replaced {b} of {n}");
 }

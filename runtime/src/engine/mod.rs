@@ -207,6 +207,21 @@ pub struct BatchMatches {
     pub coarse: Vec<[f32; 2]>,
     /// Refined matches (the coarse ones without refinement), network pixels.
     pub refined: Vec<[f32; 2]>,
+    /// Every refinement candidate (`refinement.candidates`), `per_query` for each query in
+    /// turn, the best (highest map logit + refinement logit, the one above) first: a
+    /// caller can re-rank them, as the matcher's mutual check does. One per query, the
+    /// match above, with a single candidate or no refinement.
+    pub candidates: Vec<Candidate>,
+    pub per_query: usize,
+}
+
+/// A cell of a query's correspondence map and its refinement (network pixels).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Candidate {
+    pub cell: usize,
+    pub score: f32,
+    pub coarse: [f32; 2],
+    pub refined: [f32; 2],
 }
 
 impl BatchMatches {
@@ -215,6 +230,7 @@ impl BatchMatches {
         self.scores.clear();
         self.coarse.clear();
         self.refined.clear();
+        self.candidates.clear();
     }
 }
 
@@ -745,28 +761,37 @@ impl<E: Elem> Engine<E> {
             ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
                 s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &ws.stage);
             out.refined.resize(lq, [0.0; 2]);
+            out.per_query = per;
             let rs = s.refinement.scale as f32;
+            let mp = maps.as_deref().unwrap_or(&[]);
             for i in 0..lq {
-                // The candidate with the highest map logit + refinement logit (first on ties).
-                let mut best = i * per;
-                if per > 1 {
-                    let mp = maps.as_deref().unwrap_or(&[]);
-                    let logit = |j: usize| mp[i * t + ws.cand[j]] + rs * ws.fine_s[j];
-                    for j in i * per + 1..(i + 1) * per {
-                        if logit(j) > logit(best) {
-                            best = j;
-                        }
+                // Candidates by map logit + refinement logit, highest first (a stable
+                // insertion sort: the first on ties; at most 7 of them).
+                let logit = |j: usize| if per > 1 { mp[i * t + ws.cand[j]] + rs * ws.fine_s[j] } else { 0.0 };
+                let mut order = [0usize; 8];
+                for (n, j) in (i * per..(i + 1) * per).enumerate() {
+                    let mut p = n;
+                    while p > 0 && logit(order[p - 1]) < logit(j) {
+                        order[p] = order[p - 1];
+                        p -= 1;
                     }
-                    let cell = ws.cand[best];
-                    out.cells[i] = cell;
-                    out.scores[i] = mp[i * t + cell];
-                    out.coarse[i] = cell_centre(cell / tgw, cell % tgw);
+                    order[p] = j;
                 }
-                let r = ws.fine_r[best];
-                out.refined[i] = [r[0] / tx, r[1] / ty];
+                for &j in &order[..per] {
+                    let cell = ws.cand[j];
+                    let r = ws.fine_r[j];
+                    let score = if per > 1 { mp[i * t + cell] } else { out.scores[i] };
+                    out.candidates.push(Candidate { cell, score, coarse: cell_centre(cell / tgw, cell % tgw), refined: [r[0] / tx, r[1] / ty] });
+                }
+                let best = out.candidates[i * per];
+                (out.cells[i], out.scores[i], out.coarse[i], out.refined[i]) = (best.cell, best.score, best.coarse, best.refined);
             }
         } else {
             out.refined.extend_from_slice(&out.coarse);
+            out.per_query = 1;
+            for i in 0..lq {
+                out.candidates.push(Candidate { cell: out.cells[i], score: out.scores[i], coarse: out.coarse[i], refined: out.refined[i] });
+            }
         }
         ws.maps = own;
         Ok(())

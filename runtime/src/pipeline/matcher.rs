@@ -9,7 +9,7 @@ use image::DynamicImage;
 use sam_spec::Spec;
 
 use super::preprocess::{prepare, prepare_refinement, ImageError, Prepared};
-use crate::engine::{BatchMatches, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
+use crate::engine::{BatchMatches, Candidate, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
 use crate::kernels::Elem;
 use crate::weights::{SplitMix, Weights, WeightsError};
 
@@ -41,7 +41,8 @@ pub struct Match {
     /// The correspondence map's value at the coarse match.
     pub score: f32,
     /// With the mutual check: whether matching the target point back lands within the
-    /// tolerance of the query.
+    /// tolerance of the query. With several refinement candidates, the match is the best
+    /// (by logit) of those that do, or the best of all when none does.
     pub mutual: Option<bool>,
 }
 
@@ -55,7 +56,8 @@ pub struct Matches {
 #[derive(Debug, Clone)]
 pub struct MatchOptions {
     pub engine: EngineOptions,
-    /// Mutual nearest-neighbour check (match each target point back to the source).
+    /// Mutual nearest-neighbour check (match each target point back to the source; every
+    /// candidate's, with `refinement.candidates` > 1).
     pub mutual: bool,
     /// Tolerance of the mutual check, source pixels (the paper: 5).
     pub mutual_px: f32,
@@ -162,44 +164,49 @@ impl<E: Elem> Matcher<E> {
             self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
         }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
-        let fwd = self.run(&net, false)?;
-        let mut matches: Vec<Match> = queries
-            .iter()
-            .zip(&fwd)
-            .map(|(&q, &(refined, coarse, score))| Match {
-                source: q,
-                target: to_original(refined, &pt),
-                coarse: to_original(coarse, &pt),
-                score,
-                mutual: None,
-            })
-            .collect();
+        let (per, fwd) = self.run(&net, false)?;
+        // Which candidate each query keeps: the best by logit, or with the mutual check the
+        // best whose back-match lands within the tolerance (every candidate is matched
+        // back, so `refinement.candidates = k` costs k times the back pass).
+        let mut pick: Vec<(usize, Option<bool>)> = vec![(0, None); queries.len()];
         if self.opts.mutual {
-            // Back from the target: its refined matches are the queries.
-            let back_q: Vec<[usize; 2]> = fwd
-                .iter()
-                .map(|&(r, _, _)| [(r[0].round() as usize).min(pt.width - 1), (r[1].round() as usize).min(pt.height - 1)])
-                .collect();
-            let back = self.run(&back_q, true)?;
-            for (m, &(r, _, _)) in matches.iter_mut().zip(&back) {
-                let b = to_original(r, &ps);
-                let d = ((b[0] - m.source[0]).powi(2) + (b[1] - m.source[1]).powi(2)).sqrt();
-                m.mutual = Some(d <= self.opts.mutual_px);
+            let back_q: Vec<[usize; 2]> =
+                fwd.iter().map(|c| [(c.refined[0].round() as usize).min(pt.width - 1), (c.refined[1].round() as usize).min(pt.height - 1)]).collect();
+            let (bper, back) = self.run(&back_q, true)?;
+            for (i, (p, &q)) in pick.iter_mut().zip(queries).enumerate() {
+                let ok = |j: usize| {
+                    let b = to_original(back[(i * per + j) * bper].refined, &ps);
+                    ((b[0] - q[0]).powi(2) + (b[1] - q[1]).powi(2)).sqrt() <= self.opts.mutual_px
+                };
+                *p = match (0..per).find(|&j| ok(j)) {
+                    Some(j) => (j, Some(true)),
+                    None => (0, Some(false)),
+                };
             }
         }
+        let matches = queries
+            .iter()
+            .zip(&pick)
+            .enumerate()
+            .map(|(i, (&q, &(j, mutual)))| {
+                let c = &fwd[i * per + j];
+                Match { source: q, target: to_original(c.refined, &pt), coarse: to_original(c.coarse, &pt), score: c.score, mutual }
+            })
+            .collect();
         Ok(Matches { matches, source_size: [sw, sh], target_size: [target.width(), target.height()] })
     }
 
     /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
-    #[allow(clippy::type_complexity)]
-    fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<Vec<([f32; 2], [f32; 2], f32)>, MatchError> {
+    /// Every query's refinement candidates, `per` each in turn, best first.
+    fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<(usize, Vec<Candidate>), MatchError> {
         let l = self.engine.spec().latent.queries;
         let mut order: Vec<usize> = (0..queries.len()).collect();
         let mut rng = SplitMix::new(self.opts.shuffle_seed);
         for i in (1..order.len()).rev() {
             order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
-        let mut res = vec![([0.0; 2], [0.0; 2], 0.0); queries.len()];
+        let mut res = Vec::new();
+        let mut per = 1;
         let mut batch = Vec::with_capacity(l);
         for chunk in order.chunks(l) {
             batch.clear();
@@ -212,11 +219,13 @@ impl<E: Elem> Matcher<E> {
                 }
             }
             self.engine.match_batch(&mut self.ws, s, t, &batch, &mut self.out, None)?;
+            per = self.out.per_query;
+            res.resize(queries.len() * per, Candidate::default());
             for (k, &i) in chunk.iter().enumerate() {
-                res[i] = (self.out.refined[k], self.out.coarse[k], self.out.scores[k]);
+                res[i * per..(i + 1) * per].copy_from_slice(&self.out.candidates[k * per..(k + 1) * per]);
             }
         }
-        Ok(res)
+        Ok((per, res))
     }
 }
 

@@ -201,6 +201,9 @@ pub struct Outputs {
     pub window_maps: Option<Tensor>,
     /// Refined matches, network pixels (x, y); the coarse ones without refinement.
     pub refined: Vec<[f32; 2]>,
+    /// Each query's refinement candidates (cell, refined match), best (map logit + window
+    /// logit) first; the match above alone with one candidate or no refinement.
+    pub candidates: Vec<Vec<(usize, [f32; 2])>>,
 }
 
 /// The refinement head: per query, the source FPN descriptor at the query pixel against the
@@ -432,7 +435,7 @@ impl Sam {
             .into_iter().map(|c| c as usize).collect();
         let (_, tw) = target.grid();
         let coarse: Vec<[f32; 2]> = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
-        let (window_maps, refined, cells, coarse) = match (&self.refiner, &source.refinement, &target.refinement) {
+        let (window_maps, refined, cells, coarse, candidates) = match (&self.refiner, &source.refinement, &target.refinement) {
             (Some(r), Some(fs), Some(ft)) => {
                 let (_, _, sh, sw) = fs.dims4()?;
                 let (_, _, th, tw_) = ft.dims4()?;
@@ -457,29 +460,30 @@ impl Sam {
                 }
                 let (m, p) = r.refine_window(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
                 let best: Vec<f32> = m.max(D::Minus1)?.to_vec1()?;
-                // Per query, the candidate with the highest map logit + window logit.
-                let (mut pick, mut j0) = (Vec::new(), 0);
+                // Per query, the candidates by map logit + window logit, highest first (a
+                // stable sort: the first on ties).
+                let (mut pick, mut ranked, mut j0) = (Vec::new(), Vec::new(), 0);
                 for (i, cs) in cand.iter().enumerate() {
-                    let mut b = j0;
+                    let mut js: Vec<usize> = (j0..j0 + cs.len()).collect();
                     if k > 1 {
-                        for j in j0 + 1..j0 + cs.len() {
-                            if rows[i][cs[j - j0]] + best[j] > rows[i][cs[b - j0]] + best[b] {
-                                b = j;
-                            }
-                        }
+                        js.sort_by(|&a, &b| (rows[i][cs[b - j0]] + best[b]).total_cmp(&(rows[i][cs[a - j0]] + best[a])));
                     }
-                    pick.push((b, cs[b - j0]));
+                    pick.push((js[0], cs[js[0] - j0]));
+                    ranked.push(js.iter().map(|&j| (cs[j - j0], [p[j][0] / tx, p[j][1] / ty])).collect());
                     j0 += cs.len();
                 }
                 let idx = Tensor::from_vec(pick.iter().map(|&(j, _)| j as u32).collect::<Vec<_>>(), pick.len(), m.device())?;
                 let cells: Vec<usize> = pick.iter().map(|&(_, c)| c).collect();
                 let coarse = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
                 let refined = pick.iter().map(|&(j, _)| [p[j][0] / tx, p[j][1] / ty]).collect();
-                (Some(m.index_select(&idx, 0)?), refined, cells, coarse)
+                (Some(m.index_select(&idx, 0)?), refined, cells, coarse, ranked)
             }
-            _ => (None, coarse.clone(), cells, coarse),
+            _ => {
+                let ranked = cells.iter().zip(&coarse).map(|(&c, &x)| vec![(c, x)]).collect();
+                (None, coarse.clone(), cells, coarse, ranked)
+            }
         };
-        Ok(Outputs { descriptors, stack, maps, cells, coarse, window_maps, refined })
+        Ok(Outputs { descriptors, stack, maps, cells, coarse, window_maps, refined, candidates })
     }
 
     /// Source and target images `[1, C, H, W]` and one batch of queries.
