@@ -8,7 +8,8 @@
 //! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS [SPEC]]`
 //! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model; SPEC: a spec file
 //! for them instead of sam-tiny.toml; `SYNTH_QUERIES=N`: only each pair's first N of its
-//! 256 queries; `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`)
+//! 256 queries; `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`; `SYNTH_MUTUAL=1`: with
+//! the mutual check, which chooses among the refinement candidates)
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -22,6 +23,8 @@ fn main() {
     let (w, h) = args.get(4).and_then(|s| s.split_once('x')).map_or((320, 240), |(a, b)| (a.parse().unwrap(), b.parse().unwrap()));
     let shift: f64 = args.get(5).map_or(0.0, |s| s.parse().unwrap());
     let mut opts = MatchOptions::default();
+    let opts_mutual = std::env::var("SYNTH_MUTUAL").is_ok_and(|v| v == "1");
+    opts.mutual = opts_mutual;
     if let Ok(v) = std::env::var("SYNTH_FILL_BELOW") {
         opts.fill_below = v.parse().expect("a count");
     }
@@ -39,7 +42,7 @@ fn main() {
     let env = |k: &str| std::env::var(k).ok().map(|v| v.parse::<usize>().expect("a count"));
     let nq = env("SYNTH_QUERIES").unwrap_or(usize::MAX);
     // Errors of every query of every pair, coarse and refined (all have ground truth).
-    let (mut coarse, mut refined) = (Vec::new(), Vec::new());
+    let (mut coarse, mut refined, mut kept) = (Vec::new(), Vec::new(), Vec::new());
     // Coarse misses by where the query sits (eighths of the height, of the width): a miss is
     // more than two 1/4-resolution cells (8 px) off, the evaluation's 20 px at its 2.5x scale.
     let (mut rows, mut cols) = ([(0usize, 0usize); 8], [(0usize, 0usize); 8]);
@@ -58,12 +61,19 @@ fn main() {
             rows[r] = (rows[r].0 + 1, rows[r].1 + miss);
             cols[c] = (cols[c].0 + 1, cols[c].1 + miss);
             refined.push(err(mt.target));
+            if mt.mutual == Some(true) {
+                kept.push(err(mt.target));
+            }
         }
     }
     println!("{pairs} synthetic pairs {w}x{h}, warp {warp}, shift {shift}, {} queries", coarse.len());
     println!("eta (px)   {}", MA_ETAS.map(|e| format!("{e:>6}")).join(""));
     for (name, errors) in [("coarse", &coarse), ("refined", &refined)] {
         println!("{name:<10} {}", MA_ETAS.map(|e| format!("{:>6.3}", ma(errors, e).unwrap_or(0.0))).join(""));
+    }
+    if opts_mutual {
+        // Precision of what the check keeps.
+        println!("mutual: {} of {}, refined MA@5 of those {:.3}", kept.len(), coarse.len(), ma(&kept, 5.0).unwrap_or(0.0));
     }
     let shares = |b: [(usize, usize); 8]| b.map(|(n, m)| format!("{:>6.2}", m as f64 / n.max(1) as f64)).join("");
     println!("coarse misses (> 8 px) by eighth of the source");
