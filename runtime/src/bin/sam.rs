@@ -169,7 +169,8 @@ struct MatchArgs {
     /// lines are then coloured by pixel error, 0 to 10 px.
     #[arg(long)]
     homography: Option<PathBuf>,
-    /// Mutual nearest-neighbour check (5 px).
+    /// Mutual nearest-neighbour check (5 px); with the spec's several refinement candidates
+    /// (sam-tiny: 5) every candidate is matched back and the best that lands is kept.
     #[arg(long)]
     mnn: bool,
     /// Weights (safetensors); default: the model compiled into the binary.
