@@ -177,6 +177,7 @@ pub struct Workspace<E = f32> {
     fine_c: Vec<[f32; 2]>,
     fine_r: Vec<[f32; 2]>,
     fine_s: Vec<f32>,
+    fine_o: Vec<usize>,
     /// Correspondence maps when re-ranking needs them and the caller asked for none.
     maps: Buf<f32>,
     attn: PerThread<AttnScratch>,
@@ -339,6 +340,7 @@ impl<E: Elem> Engine<E> {
             fine_c: vec![],
             fine_r: vec![],
             fine_s: vec![],
+            fine_o: vec![],
             maps: Buf::default(),
             attn: PerThread::new(n, || AttnScratch::new(dh)),
             conv: PerThread::new(n, || Buf::zeroed(conv)),
@@ -759,7 +761,7 @@ impl<E: Elem> Engine<E> {
             ws.fine_r.resize(nc, [0.0; 2]);
             ws.fine_s.resize(nc, 0.0);
             ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
-                s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &ws.stage);
+                s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
             out.refined.resize(lq, [0.0; 2]);
             out.per_query = per;
             let rs = s.refinement.scale as f32;

@@ -661,18 +661,29 @@ pub fn refine<E: Elem>(
     coarse: &[[f32; 2]],
     out: &mut [[f32; 2]],
     scores: &mut [f32],
+    order: &mut Vec<usize>,
     stage: &Stage,
 ) {
     let optr = out.as_mut_ptr() as usize;
     let sptr = scores.as_mut_ptr() as usize;
     let r = (win / 2) as isize;
+    // Windows in raster order of their centres, so that neighbours share the target rows
+    // they read in cache (in the caller's order each window's rows came from memory:
+    // the loads were half the kernel's time). Each window's result is unchanged.
+    order.clear();
+    order.extend(0..queries.len());
+    order.sort_unstable_by_key(|&i| {
+        let [x, y] = window_centre(coarse[i], tw, thh);
+        (y, x, i)
+    });
+    let order = &order[..];
     let per = 32;
     th.run(queries.len().div_ceil(per), &|task, slot| {
         let (i0, i1) = (task * per, ((task + 1) * per).min(queries.len()));
         // SAFETY: one task per slot at a time.
         let buf = unsafe { stage.get(slot) };
         let (da, tb) = buf.split_at_mut(f);
-        for i in i0..i1 {
+        for &i in &order[i0..i1] {
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
             let [cx, cy] = window_centre(coarse[i], tw, thh);
@@ -694,7 +705,7 @@ pub fn refine<E: Elem>(
                     }
                 }
             }
-            // SAFETY: the task owns entries i0..i1 of both.
+            // SAFETY: the task owns entries order[i0..i1] of both.
             unsafe {
                 *(optr as *mut [f32; 2]).add(i) = best.1;
                 *(sptr as *mut f32).add(i) = best.0;
