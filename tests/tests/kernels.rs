@@ -1,6 +1,7 @@
 //! Kernels against plain references: GEMM on a curated list of edge shapes (1×N, tails,
 //! sizes not divisible by the tiles, K past one K block) for every ISA this CPU runs, and
-//! the elementwise SIMD paths bit-exact against the scalar oracle.
+//! the elementwise SIMD paths and the refinement's window correlation bit-exact against the
+//! scalar oracle.
 
 mod common;
 
@@ -117,6 +118,32 @@ fn grouped_gemm_edge_shapes_on_every_isa() {
             }
         }
         eprintln!("{isa:?}: worst grouped GEMM error {worst:.2e} (relative to 1+|c|, per sqrt(k))");
+    }
+}
+
+/// The refinement window's correlation on edge shapes (one pixel, tails of the eight-pixel
+/// blocks, channels not a multiple of eight): every ISA bit-exact against the scalar oracle,
+/// and the oracle within rounding of a plain f64 dot product.
+#[test]
+fn window_dots_edge_shapes_on_every_isa() {
+    let oracle = Isa::Scalar.kernels().unwrap();
+    for &f in &[1usize, 3, 7, 8, 9, 16, 31, 32, 33, 64] {
+        for &n in &[1usize, 2, 7, 8, 9, 15, 16, 17, 27, 64] {
+            let d = random(f, (f * 100 + n) as u64);
+            let px = random(n * f, (f * 100 + n) as u64 + 7);
+            let mut want = vec![0f32; n];
+            (oracle.window_dots)(&d, &px, &mut want);
+            for (p, &w) in want.iter().enumerate() {
+                let exact: f64 = (0..f).map(|c| d[c] as f64 * px[p * f + c] as f64).sum();
+                let scale: f64 = (0..f).map(|c| (d[c] as f64 * px[p * f + c] as f64).abs()).sum();
+                assert!((w as f64 - exact).abs() <= 1e-6 * scale.max(1e-30) * (f as f64), "f {f} n {n} pixel {p}: {w} vs {exact}");
+            }
+            for isa in Isa::available() {
+                let mut got = vec![0f32; n];
+                ((isa.kernels().unwrap()).window_dots)(&d, &px, &mut got);
+                assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{isa:?} f {f} n {n}");
+            }
+        }
     }
 }
 

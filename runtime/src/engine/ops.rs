@@ -682,26 +682,31 @@ pub fn refine<E: Elem>(
         let (i0, i1) = (task * per, ((task + 1) * per).min(queries.len()));
         // SAFETY: one task per slot at a time.
         let buf = unsafe { stage.get(slot) };
-        let (da, tb) = buf.split_at_mut(f);
+        let (da, rest) = buf.split_at_mut(f);
+        // A window row's scores, and its target pixels widened (in chunks where the stage
+        // is small for them: it is sized for the other ops).
+        let (dots, tb) = rest.split_at_mut(win.min(rest.len() / (f + 1)).max(1));
+        let chunk = (tb.len() / f).min(dots.len()).max(1);
         for &i in &order[i0..i1] {
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
             let [cx, cy] = window_centre(coarse[i], tw, thh);
             let mut best = (f32::NEG_INFINITY, [cx as f32, cy as f32]);
+            let (x0, x1) = ((cx as isize - r).max(0) as usize, ((cx as isize + r + 1) as usize).min(tw));
             for dy in -r..=r {
                 let y = cy as isize + dy;
                 if y < 0 || y as usize >= thh {
                     continue;
                 }
-                for dx in -r..=r {
-                    let x = cx as isize + dx;
-                    if x < 0 || x as usize >= tw {
-                        continue;
-                    }
-                    let p = (y as usize * tw + x as usize) * f;
-                    let score = dot(desc, read(kern, &tgt[p..p + f], tb));
-                    if score > best.0 {
-                        best = (score, [x as f32, y as f32]);
+                let y = y as usize;
+                for a in (x0..x1).step_by(chunk) {
+                    let n = chunk.min(x1 - a);
+                    let p = (y * tw + a) * f;
+                    (kern.window_dots)(desc, read(kern, &tgt[p..p + n * f], tb), &mut dots[..n]);
+                    for (j, &score) in dots[..n].iter().enumerate() {
+                        if score > best.0 {
+                            best = (score, [(a + j) as f32, y as f32]);
+                        }
                     }
                 }
             }
@@ -714,19 +719,3 @@ pub fn refine<E: Elem>(
     });
 }
 
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut s = [0f32; 8];
-    let mut ca = a.chunks_exact(8);
-    let mut cb = b.chunks_exact(8);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for j in 0..8 {
-            s[j] += x[j] * y[j];
-        }
-    }
-    let mut t = s.iter().sum::<f32>();
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
-        t += x * y;
-    }
-    t
-}

@@ -282,3 +282,102 @@ macro_rules! per_isa {
 
 per_isa!(gelu: fn(x: &mut [f32]); gelu_f32__scalar, gelu_f32__avx2, gelu_f32__avx512);
 per_isa!(layer_norm: fn(x: &mut [f32], w: &[f32], b: &[f32], eps: f32); layer_norm_f32__scalar, layer_norm_f32__avx2, layer_norm_f32__avx512);
+
+/// The refinement's window correlation, one window row: `out[p] = Σ_c d[c] · px[p·F + c]`
+/// for `F = d.len()` channels (pixel-major rows, as the NHWC features store them). The
+/// oracle's order: eight lane sums over the channels in blocks of eight (a multiply, then
+/// an add), the lanes added in order from zero, then the channels past the last block.
+#[inline(always)]
+fn dot8(d: &[f32], x: &[f32]) -> f32 {
+    let mut s = [0f32; 8];
+    let (mut cd, mut cx) = (d.chunks_exact(8), x.chunks_exact(8));
+    for (a, b) in (&mut cd).zip(&mut cx) {
+        for j in 0..8 {
+            s[j] += a[j] * b[j];
+        }
+    }
+    let mut t = 0f32;
+    for v in s {
+        t += v;
+    }
+    for (a, b) in cd.remainder().iter().zip(cx.remainder()) {
+        t += a * b;
+    }
+    t
+}
+
+pub(crate) fn window_dots_f32__scalar(d: &[f32], px: &[f32], out: &mut [f32]) {
+    let f = d.len();
+    for (p, o) in out.iter_mut().enumerate() {
+        *o = dot8(d, &px[p * f..(p + 1) * f]);
+    }
+}
+
+/// Eight pixels at a time: their lane sums transposed so that one vector add per lane
+/// adds every pixel's lanes in the oracle's order (the same bits, no horizontal sums).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn window_dots_avx2(d: &[f32], px: &[f32], out: &mut [f32]) {
+    use core::arch::x86_64::*;
+    let (f, n) = (d.len(), out.len());
+    assert!(px.len() >= n * f);
+    let f8 = f / 8 * 8;
+    let (dp, pp) = (d.as_ptr(), px.as_ptr());
+    let mut p = 0;
+    while p + 8 <= n {
+        let mut s = [_mm256_setzero_ps(); 8];
+        for c in (0..f8).step_by(8) {
+            let dv = _mm256_loadu_ps(dp.add(c));
+            for (j, sj) in s.iter_mut().enumerate() {
+                *sj = _mm256_add_ps(*sj, _mm256_mul_ps(dv, _mm256_loadu_ps(pp.add((p + j) * f + c))));
+            }
+        }
+        // 8×8 transpose: r[l] holds lane l of the eight pixels' sums.
+        let t0 = _mm256_unpacklo_ps(s[0], s[1]);
+        let t1 = _mm256_unpackhi_ps(s[0], s[1]);
+        let t2 = _mm256_unpacklo_ps(s[2], s[3]);
+        let t3 = _mm256_unpackhi_ps(s[2], s[3]);
+        let t4 = _mm256_unpacklo_ps(s[4], s[5]);
+        let t5 = _mm256_unpackhi_ps(s[4], s[5]);
+        let t6 = _mm256_unpacklo_ps(s[6], s[7]);
+        let t7 = _mm256_unpackhi_ps(s[6], s[7]);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        let r = [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ];
+        let mut t = _mm256_setzero_ps();
+        for v in r {
+            t = _mm256_add_ps(t, v);
+        }
+        for c in f8..f {
+            let x = [0, 1, 2, 3, 4, 5, 6, 7].map(|j| *pp.add((p + j) * f + c));
+            t = _mm256_add_ps(t, _mm256_mul_ps(_mm256_set1_ps(*dp.add(c)), _mm256_loadu_ps(x.as_ptr())));
+        }
+        _mm256_storeu_ps(out.as_mut_ptr().add(p), t);
+        p += 8;
+    }
+    for q in p..n {
+        out[q] = dot8(d, &px[q * f..(q + 1) * f]);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn window_dots_f32__avx2(d: &[f32], px: &[f32], out: &mut [f32]) {
+    // SAFETY: only reachable through `Isa::kernels`, which checks the CPU (AVX-512
+    // machines run it too: the window rows are a few blocks of eight pixels).
+    unsafe { window_dots_avx2(d, px, out) }
+}

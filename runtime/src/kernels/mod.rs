@@ -69,6 +69,7 @@ impl Isa {
                 row_max: e::row_max_f32__scalar,
                 gelu: e::gelu_f32__scalar,
                 layer_norm: e::layer_norm_f32__scalar,
+                window_dots: e::window_dots_f32__scalar,
                 wino_input: winograd::wino_input__scalar::<f32>,
                 wino_output: winograd::wino_output__scalar::<f32>,
                 wino_input_h: winograd::wino_input__scalar::<f16>,
@@ -85,6 +86,7 @@ impl Isa {
                 row_max: e::row_max_f32__avx2,
                 gelu: e::gelu_f32__avx2,
                 layer_norm: e::layer_norm_f32__avx2,
+                window_dots: e::window_dots_f32__avx2,
                 wino_input: winograd::wino_input__avx2::<f32>,
                 wino_output: winograd::wino_output__avx2::<f32>,
                 wino_input_h: winograd::wino_input__avx2::<f16>,
@@ -101,6 +103,7 @@ impl Isa {
                 row_max: e::row_max_f32__avx512,
                 gelu: e::gelu_f32__avx512,
                 layer_norm: e::layer_norm_f32__avx512,
+                window_dots: e::window_dots_f32__avx2,
                 wino_input: winograd::wino_input__avx512::<f32>,
                 wino_output: winograd::wino_output__avx512::<f32>,
                 wino_input_h: winograd::wino_input__avx512::<f16>,
@@ -130,6 +133,8 @@ pub struct Kernels {
     pub gelu: fn(&mut [f32]),
     /// LayerNorm of one vector in place: `(x - mean) / sqrt(var + eps) * w + b`.
     pub layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
+    /// The refinement window's correlation, one row: `out[p] = <d, px[p·F..(p+1)·F]>`.
+    pub window_dots: fn(&[f32], &[f32], &mut [f32]),
     /// f32 → half slice conversion (round to nearest even), the half variant's stores; its
     /// loads widen with `gemm.h2f`.
     pub f2h: elem::F2H,
