@@ -129,6 +129,31 @@ fn correlation(c: &mut Criterion) {
     g.finish();
 }
 
+/// The refinement's window correlation + argmax at sam-tiny's shape under `--mnn` on an
+/// 800x640 pair: one batch of 256 queries x 5 candidates, 27x27 windows, 32 FPN channels
+/// (random centres, so each window's rows come from all over the target, as the back pass
+/// finds them). The scalar oracle next to the engine's ISA.
+fn refine(c: &mut Criterion) {
+    let th = Threads::new(0).unwrap();
+    let mut g = c.benchmark_group("refine");
+    g.sample_size(10);
+    let (w, h, f, win, n) = (800usize, 640usize, 32usize, 27usize, 1280usize);
+    let (src, tgt) = (rand(w * h * f, 8), rand(w * h * f, 9));
+    let mut r = SplitMix::new(10);
+    let queries: Vec<[usize; 2]> = (0..n).map(|_| [(r.next_u64() % w as u64) as usize, (r.next_u64() % h as u64) as usize]).collect();
+    let coarse: Vec<[f32; 2]> = (0..n).map(|_| [(r.next_u64() % w as u64) as f32, (r.next_u64() % h as u64) as f32]).collect();
+    let (mut out, mut scores, mut order) = (vec![[0f32; 2]; n], vec![0f32; n], Vec::new());
+    let stage = PerThread::new(th.count(), || Buf::zeroed(16384));
+    g.throughput(Throughput::Elements((2 * n * win * win * f) as u64));
+    for (name, isa) in [("engine", Isa::detect()), ("scalar", Isa::Scalar)] {
+        let kern = isa.kernels().unwrap();
+        g.bench_function(BenchmarkId::new(name, "sam-tiny 1280 windows 27x27x32 on 800x640"), |b| {
+            b.iter(|| ops::refine(&kern, &th, &src, &tgt, w, w, h, f, win, &queries, &coarse, &mut out, &mut scores, &mut order, &stage))
+        });
+    }
+    g.finish();
+}
+
 /// (layer, input H x W, cin, cout, kernel, stride)
 const CONV: [(&str, usize, usize, usize, usize, usize, usize); 4] = [
     ("sam refinement stem 7x7 3->64 at 480x640", 480, 640, 3, 64, 7, 1),
@@ -203,5 +228,5 @@ fn match_grid(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, peak, linear, attention, correlation, conv, match_grid);
+criterion_group!(benches, peak, linear, attention, correlation, refine, conv, match_grid);
 criterion_main!(benches);
