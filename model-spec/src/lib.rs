@@ -506,6 +506,14 @@ impl Validator {
             if !(1..=7).contains(&r.candidates) {
                 // The engine's one-pass selection keeps 9(k-1)+1 <= 64 cells.
                 self.err("refinement.candidates", format!("must be 1 to 7, got {}", r.candidates));
+            } else {
+                // Each pick rules out at most 9 cells, so 9(k-1)+1 cells always hold k picks:
+                // every query then has exactly k candidates, which the engine relies on.
+                let side = s.input.min_side / TOKEN_STRIDE;
+                let need = 9 * (r.candidates - 1) + 1;
+                if side * side < need {
+                    self.err("refinement.candidates", format!("{} candidates need a token grid of at least {need} cells; input.min_side {} gives {side}x{side}", r.candidates, s.input.min_side));
+                }
             }
             if let Some(side) = r.longer_side {
                 if side < s.input.longer_side {

@@ -56,6 +56,11 @@ fn broken_specs_name_the_field() {
         assert!(msg.contains(field), "editing `{from}` -> `{to}`: error `{msg}` does not name `{field}`");
         assert!(!msg.contains('\n'), "error is not one line: {msg}");
     }
+    // A 16 px side is a 4x4 token grid: too small to always hold five candidates apart
+    // (a 32 px one holds them).
+    let small = edit("min_side = 32", "min_side = 16").replacen("window = 11", "window = 11\ncandidates = 5", 1);
+    assert!(rejected_field(&small).contains("refinement.candidates"));
+    assert!(Spec::from_toml_str(&edit("window = 11", "window = 11\ncandidates = 5")).is_ok());
     // A missing key and a value of the wrong type are parse errors that name the key.
     let msg = rejected_field(&edit("self_layers = 16      # S\n", ""));
     assert!(msg.contains("self_layers"), "{msg}");
