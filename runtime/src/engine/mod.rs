@@ -715,7 +715,7 @@ impl<E: Elem> Engine<E> {
         // Re-ranking the map's top cells by their refinement needs the maps themselves.
         let kc = if self.model.refinement.is_some() { s.refinement.candidates.max(1) } else { 1 };
         let mut own = std::mem::take(&mut ws.maps);
-        let maps: Option<&mut [f32]> = match maps {
+        let mut maps: Option<&mut [f32]> = match maps {
             Some(m) => Some(m),
             None if kc > 1 => {
                 own.ensure(lq * t);
@@ -723,7 +723,6 @@ impl<E: Elem> Engine<E> {
             }
             None => None,
         };
-        let mut maps = maps;
         ops::correlate_argmax(k, th, &ws.x[m * d..], lq, d, hp, s.head.scale as f32, &mut ws.best[..lq], maps.as_deref_mut(), &ws.attn);
         out.clear();
         let (_, tgw) = target.grid();

@@ -212,7 +212,6 @@ pub struct Outputs {
 pub struct Refiner {
     cnn: Cnn,
     fpn: Fpn,
-    window: usize,
     scale: f64,
 }
 
@@ -226,7 +225,6 @@ impl Refiner {
         Ok(Self {
             cnn: Cnn::new(vb.pp("cnn"), cnn_spec, spec.input.color.channels())?,
             fpn: Fpn::new(vb.pp("fpn"), cnn_spec, r.fpn_channels, r.fpn_upsample)?,
-            window: r.window,
             scale: r.scale,
         })
     }
@@ -237,19 +235,9 @@ impl Refiner {
         self.fpn.forward(&taps, h, w)
     }
 
-    /// Returns the window maps `[Lq, window²]` and the refined pixel of each query.
+    /// Returns the window maps `[Lq, window²]` and the refined pixel of each query, in
+    /// windows of side `window` (odd: the spec's, or scaled for finer features).
     pub fn refine(
-        &self,
-        source: &Tensor,
-        target: &Tensor,
-        queries: &[[usize; 2]],
-        coarse: &[[f32; 2]],
-    ) -> Result<(Tensor, Vec<[f32; 2]>)> {
-        self.refine_window(source, target, queries, coarse, self.window)
-    }
-
-    /// [`refine`](Self::refine) with a window of another side (odd).
-    pub fn refine_window(
         &self,
         source: &Tensor,
         target: &Tensor,
@@ -458,24 +446,25 @@ impl Sam {
                         c.push([cx * tx, cy * ty]);
                     }
                 }
-                let (m, p) = r.refine_window(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
+                let (m, p) = r.refine(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
                 let best: Vec<f32> = m.max(D::Minus1)?.to_vec1()?;
                 // Per query, the candidates by map logit + window logit, highest first (a
                 // stable sort: the first on ties).
-                let (mut pick, mut ranked, mut j0) = (Vec::new(), Vec::new(), 0);
+                // The kept candidate's window map (its index among all windows) per query.
+                let (mut pick, mut ranked, mut j0) = (Vec::new(), Vec::<Vec<(usize, [f32; 2])>>::new(), 0);
                 for (i, cs) in cand.iter().enumerate() {
                     let mut js: Vec<usize> = (j0..j0 + cs.len()).collect();
                     if k > 1 {
                         js.sort_by(|&a, &b| (rows[i][cs[b - j0]] + best[b]).total_cmp(&(rows[i][cs[a - j0]] + best[a])));
                     }
-                    pick.push((js[0], cs[js[0] - j0]));
+                    pick.push(js[0] as u32);
                     ranked.push(js.iter().map(|&j| (cs[j - j0], [p[j][0] / tx, p[j][1] / ty])).collect());
                     j0 += cs.len();
                 }
-                let idx = Tensor::from_vec(pick.iter().map(|&(j, _)| j as u32).collect::<Vec<_>>(), pick.len(), m.device())?;
-                let cells: Vec<usize> = pick.iter().map(|&(_, c)| c).collect();
+                let idx = Tensor::from_vec(pick, ranked.len(), m.device())?;
+                let cells: Vec<usize> = ranked.iter().map(|r| r[0].0).collect();
                 let coarse = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
-                let refined = pick.iter().map(|&(j, _)| [p[j][0] / tx, p[j][1] / ty]).collect();
+                let refined = ranked.iter().map(|r| r[0].1).collect();
                 (Some(m.index_select(&idx, 0)?), refined, cells, coarse, ranked)
             }
             _ => {
