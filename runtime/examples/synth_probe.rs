@@ -8,8 +8,10 @@
 //! `cargo run --release -p sam-runtime --example synth_probe -- PHOTOS [PAIRS] [WARP] [WxH] [SHIFT] [WEIGHTS [SPEC]]`
 //! (WEIGHTS: a sam-tiny weights file instead of the compiled-in model; SPEC: a spec file
 //! for them instead of sam-tiny.toml; `SYNTH_QUERIES=N`: only each pair's first N of its
-//! 256 queries; `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`; `SYNTH_MUTUAL=1`: with
-//! the mutual check, which chooses among the refinement candidates)
+//! queries; `SYNTH_PER_PAIR=N`: N queries a pair instead of 256 (4800 is the density of
+//! `sam eval`'s grid); `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`; `SYNTH_MUTUAL=1`: with
+//! the mutual check, which chooses among the refinement candidates; `SYNTH_SUPPORT=0`:
+//! without `MatchOptions::neighbour_support`)
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -25,6 +27,7 @@ fn main() {
     let mut opts = MatchOptions::default();
     let opts_mutual = std::env::var("SYNTH_MUTUAL").is_ok_and(|v| v == "1");
     opts.mutual = opts_mutual;
+    opts.neighbour_support = !std::env::var("SYNTH_SUPPORT").is_ok_and(|v| v == "0");
     if let Ok(v) = std::env::var("SYNTH_FILL_BELOW") {
         opts.fill_below = v.parse().expect("a count");
     }
@@ -41,14 +44,15 @@ fn main() {
     let spec = m.spec().clone();
     let env = |k: &str| std::env::var(k).ok().map(|v| v.parse::<usize>().expect("a count"));
     let nq = env("SYNTH_QUERIES").unwrap_or(usize::MAX);
+    let per_pair = env("SYNTH_PER_PAIR").unwrap_or(256);
     // Errors of every query of every pair, coarse and refined (all have ground truth).
-    let (mut coarse, mut refined, mut kept) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut coarse, mut refined, mut kept, mut dropped) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     // Coarse misses by where the query sits (eighths of the height, of the width): a miss is
     // more than two 1/4-resolution cells (8 px) off, the evaluation's 20 px at its 2.5x scale.
     let (mut rows, mut cols) = ([(0usize, 0usize); 8], [(0usize, 0usize); 8]);
     for i in 0..pairs {
         // Seeds far from training's step seeds, so these exact pairs were not trained on.
-        let p = make_pair(&spec, &photos, w, h, 256, Warp { strength: warp, shift }, 0x5EED_0000_0000 + i);
+        let p = make_pair(&spec, &photos, w, h, per_pair, Warp { strength: warp, shift }, 0x5EED_0000_0000 + i);
         let (s, t) = (image_of(&spec, &p, &p.source), image_of(&spec, &p, &p.target));
         let q: Vec<[f32; 2]> = p.queries.iter().take(nq).map(|&[x, y]| [x as f32, y as f32]).collect();
         let out = m.match_points(&s, &t, &q).unwrap();
@@ -63,6 +67,8 @@ fn main() {
             refined.push(err(mt.target));
             if mt.mutual == Some(true) {
                 kept.push(err(mt.target));
+            } else if mt.mutual == Some(false) {
+                dropped.push(err(mt.target));
             }
         }
     }
@@ -74,6 +80,9 @@ fn main() {
     if opts_mutual {
         // Precision of what the check keeps.
         println!("mutual: {} of {}, refined MA@5 of those {:.3}", kept.len(), coarse.len(), ma(&kept, 5.0).unwrap_or(0.0));
+        // What `neighbour_support` changes: the matches of queries with no mutual candidate.
+        let right = dropped.iter().filter(|e| e.is_some_and(|e| e <= 5.0)).count();
+        println!("not mutual: {}, within 5 px {right}", dropped.len());
     }
     let shares = |b: [(usize, usize); 8]| b.map(|(n, m)| format!("{:>6.2}", m as f64 / n.max(1) as f64)).join("");
     println!("coarse misses (> 8 px) by eighth of the source");

@@ -81,7 +81,8 @@ fn mutual_check_keeps_the_best_candidate_that_matches_back() {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
     let (spec, _) = default_model().unwrap();
     assert_eq!(spec.refinement.candidates, 5, "the shipped spec re-ranks five candidates");
-    let with = |mutual| Matcher::<f32>::embedded(MatchOptions { mutual, ..Default::default() }).unwrap();
+    // Without the neighbour support (next test), which changes the unmatched queries' picks.
+    let with = |mutual| Matcher::<f32>::embedded(MatchOptions { mutual, neighbour_support: false, ..Default::default() }).unwrap();
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap().crop_imm(100, 80, 560, 440);
     let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
     let plain = with(false).match_grid(&src, &tgt, 12).unwrap();
@@ -112,4 +113,33 @@ fn mutual_check_keeps_the_best_candidate_that_matches_back() {
     let (a, b) = (near(&moved, &back.matches[..n]), near(&replaced, &back.matches[n..]));
     eprintln!("matched back within 5 px on their own: {a} of the {n} kept, {b} of the {n} replaced");
     assert!(a > 2 * b, "kept {a}, replaced {b} of {n}");
+}
+
+#[test]
+fn neighbour_support_moves_unmatched_queries_toward_the_truth() {
+    use sam_runtime::eval::{datasets::read_homography, geometry::apply};
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let with = |neighbour_support| Matcher::<f32>::embedded(MatchOptions { mutual: true, neighbour_support, ..Default::default() }).unwrap();
+    let (x0, y0) = (100u32, 80u32);
+    let img = |f: &str| load_image(common::data_dir().join(f)).unwrap().crop_imm(x0, y0, 560, 440);
+    let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let h = read_homography(&common::data_dir().join("homography/graf/H_1_2")).unwrap();
+    // The ground truth in the crops' pixels.
+    let truth = |p: [f32; 2]| apply(&h, [(p[0] + x0 as f32) as f64, (p[1] + y0 as f32) as f64]).map(|t| [t[0] as f32 - x0 as f32, t[1] as f32 - y0 as f32]);
+    let right = |m: &Match| truth(m.source).is_some_and(|t| (t[0] - m.target[0]).hypot(t[1] - m.target[1]) <= 5.0);
+    let (off, on) = (with(false).match_grid(&src, &tgt, 8).unwrap(), with(true).match_grid(&src, &tgt, 8).unwrap());
+    let (mut changed, mut right_off, mut right_on) = (0, 0, 0);
+    for (i, (a, b)) in off.matches.iter().zip(&on.matches).enumerate() {
+        if a.mutual == Some(true) {
+            assert_eq!(a, b, "query {i}: a mutual match changed");
+        } else if a != b {
+            assert_eq!(b.mutual, Some(false), "query {i}");
+            changed += 1;
+            right_off += usize::from(right(a));
+            right_on += usize::from(right(b));
+        }
+    }
+    eprintln!("{changed} of {} unmatched queries changed; within 5 px of the truth: {right_off} before, {right_on} after", off.matches.iter().filter(|m| m.mutual == Some(false)).count());
+    assert!(changed > 0, "the support never changed a pick");
+    assert!(right_on > 2 * right_off, "{right_on} right after against {right_off} before, of {changed}");
 }

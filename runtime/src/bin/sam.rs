@@ -147,6 +147,10 @@ struct EvalArgs {
     /// so compare matchers over several.
     #[arg(long, default_value_t = 0)]
     ransac_seed: u64,
+    /// With the mutual check: leave a query none of whose candidates matches back at its
+    /// best-ranked candidate, instead of the one most of its mutual neighbours agree with.
+    #[arg(long)]
+    no_support: bool,
 }
 
 #[derive(clap::Args)]
@@ -173,6 +177,10 @@ struct MatchArgs {
     /// (sam-tiny: 5) every candidate is matched back and the best that lands is kept.
     #[arg(long)]
     mnn: bool,
+    /// With the mutual check: leave a query none of whose candidates matches back at its
+    /// best-ranked candidate, instead of the one most of its mutual neighbours agree with.
+    #[arg(long)]
+    no_support: bool,
     /// Weights (safetensors); default: the model compiled into the binary.
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -402,7 +410,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 
 /// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
 fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
-    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn)?;
+    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support)?;
     let queries = a.queries.as_ref().map(read_queries).transpose()?;
     let start = std::time::Instant::now();
     let res = match &queries {
@@ -493,9 +501,9 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     Ok(())
 }
 
-fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
+fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
-    let opts = MatchOptions { mutual, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
+    let opts = MatchOptions { mutual, neighbour_support, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
     let (spec, w) = model(weights, spec)?;
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
 }
@@ -549,7 +557,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
-            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true)?;
+            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support)?;
             run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }

@@ -42,7 +42,8 @@ pub struct Match {
     pub score: f32,
     /// With the mutual check: whether matching the target point back lands within the
     /// tolerance of the query. With several refinement candidates, the match is the best
-    /// (by logit) of those that do, or the best of all when none does.
+    /// (by logit) of those that do; when none does, the best of all, or with
+    /// [`MatchOptions::neighbour_support`] the one most mutual neighbours agree with.
     pub mutual: Option<bool>,
 }
 
@@ -71,11 +72,16 @@ pub struct MatchOptions {
     /// 0.342, 128: 0.479 / 0.384 (random context hurts once enough real queries are
     /// there); 256: 0.515. 0 never fills.
     pub fill_below: usize,
+    /// With the mutual check and several refinement candidates: a query none of whose
+    /// candidates matches back takes the candidate most of its mutual neighbours agree with
+    /// (see [`neighbour_support`]); it stays marked not mutual, so what the mutual matches
+    /// feed (homography, pose) does not change.
+    pub neighbour_support: bool,
 }
 
 impl Default for MatchOptions {
     fn default() -> Self {
-        MatchOptions { engine: EngineOptions::default(), mutual: false, mutual_px: 5.0, shuffle_seed: 0, fill_below: 48 }
+        MatchOptions { engine: EngineOptions::default(), mutual: false, mutual_px: 5.0, shuffle_seed: 0, fill_below: 48, neighbour_support: true }
     }
 }
 
@@ -183,6 +189,9 @@ impl<E: Elem> Matcher<E> {
                     None => (0, Some(false)),
                 };
             }
+            if self.opts.neighbour_support && per > 1 {
+                neighbour_support(&net, &fwd, per, &mut pick);
+            }
         }
         let matches = queries
             .iter()
@@ -229,6 +238,69 @@ impl<E: Elem> Matcher<E> {
     }
 }
 
+/// Neighbours within this many source network pixels vote (four token cells).
+const SUPPORT_RADIUS: f32 = 16.0;
+/// One token cell: the matches' own error.
+const SUPPORT_SLACK: f32 = 4.0;
+
+/// For each query with no mutual candidate (`pick` `(0, Some(false))`): the candidate that
+/// the most mutual neighbours support, ties to the better-ranked, if at least half of them
+/// do. A mutual neighbour `n` at distance `d` from query `i` supports a candidate within
+/// `d + 4` target network pixels of `n`'s match: where `i`'s match lies if the pair's
+/// local scale is at most `1 + 4 / d`, under any rotation. Not the paper's: it uses the smoothness of the
+/// pair's motion, as GMS (Bian et al., CVPR 2017) filters matches by their neighbours'
+/// support. Neighbours are found through buckets of the radius' size. The constants were
+/// chosen on synthetic pairs of photographs never trained on (dense queries,
+/// `examples/synth_probe` with `SYNTH_PER_PAIR=4800`): queries with no mutual candidate
+/// within 5 px of the truth, of 36,719: 13,832 without, 14,735 with `2d + 4` and any
+/// support, 16,336 with `d + 4` and half the neighbours (`d / 2 + 4`: 12,551, worse than
+/// none: it favours the neighbour's own match); an affine fit to the neighbours: 15,929.
+fn neighbour_support(net: &[[usize; 2]], fwd: &[Candidate], per: usize, pick: &mut [(usize, Option<bool>)]) {
+    let r = SUPPORT_RADIUS;
+    let key = |q: [usize; 2]| ((q[0] as f32 / r) as usize, (q[1] as f32 / r) as usize);
+    let (bw, bh) = net.iter().fold((1, 1), |(w, h), &q| (w.max(key(q).0 + 1), h.max(key(q).1 + 1)));
+    let mut buckets: Vec<Vec<usize>> = vec![Vec::new(); bw * bh];
+    for (n, &q) in net.iter().enumerate() {
+        if pick[n].1 == Some(true) {
+            buckets[key(q).1 * bw + key(q).0].push(n);
+        }
+    }
+    let dist = |a: [f32; 2], b: [f32; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+    let fl = |q: [usize; 2]| [q[0] as f32, q[1] as f32];
+    for (i, &q) in net.iter().enumerate() {
+        if pick[i].1 != Some(false) {
+            continue;
+        }
+        let (kx, ky) = key(q);
+        let mut support = vec![0u32; per];
+        let mut voters = 0u32;
+        for by in ky.saturating_sub(1)..(ky + 2).min(bh) {
+            for bx in kx.saturating_sub(1)..(kx + 2).min(bw) {
+                for &n in &buckets[by * bw + bx] {
+                    let d = dist(fl(q), fl(net[n]));
+                    if d > r {
+                        continue;
+                    }
+                    voters += 1;
+                    let m = fwd[n * per + pick[n].0].refined;
+                    for (j, s) in support.iter_mut().enumerate() {
+                        if dist(fwd[i * per + j].refined, m) <= d + SUPPORT_SLACK {
+                            *s += 1;
+                        }
+                    }
+                }
+            }
+        }
+        // The first of the most supported (the best-ranked among ties), if at least half
+        // the mutual neighbours support it. Votes come from mutual queries only, which keep
+        // their pick, so the order queries are visited in does not matter.
+        let best = (0..per).fold(0, |b, j| if support[j] > support[b] { j } else { b });
+        if 2 * support[best] >= voters {
+            pick[i].0 = best;
+        }
+    }
+}
+
 /// Original pixels → the network input's integer pixel (nearest, clamped).
 fn to_network(q: [f32; 2], p: &Prepared) -> [usize; 2] {
     let x = (q[0] as f64 / p.scale_x).round().max(0.0) as usize;
@@ -239,4 +311,83 @@ fn to_network(q: [f32; 2], p: &Prepared) -> [usize; 2] {
 /// Network pixels → original pixels (`x · scale`, the LoFTR convention).
 fn to_original(q: [f32; 2], p: &Prepared) -> [f32; 2] {
     [(q[0] as f64 * p.scale_x) as f32, (q[1] as f64 * p.scale_y) as f32]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cand(x: f32, y: f32) -> Candidate {
+        Candidate { refined: [x, y], ..Candidate::default() }
+    }
+
+    /// A 5×5 grid of queries 4 network pixels apart, all moved by (+30, +10), each with
+    /// two candidates: mutual queries picked the right one; the middle query and a corner
+    /// query matched nothing back.
+    #[test]
+    fn queries_without_a_mutual_candidate_take_the_one_their_neighbours_support() {
+        let net: Vec<[usize; 2]> = (0..25).map(|i| [20 + 4 * (i % 5), 20 + 4 * (i / 5)]).collect();
+        let right = |q: [usize; 2]| cand(q[0] as f32 + 30.0, q[1] as f32 + 10.0);
+        let mut fwd = Vec::new();
+        for (i, &q) in net.iter().enumerate() {
+            match i {
+                // Top-ranked wrong (100 px away), second right: the second wins.
+                12 => fwd.extend([cand(200.0, 150.0), right(q)]),
+                // Both wrong, far from every neighbour: no support, the top-ranked stays.
+                0 => fwd.extend([cand(250.0, 200.0), cand(10.0, 200.0)]),
+                // Mutual queries whose pick is their second candidate.
+                _ => fwd.extend([cand(0.0, 0.0), right(q)]),
+            }
+        }
+        let mut pick: Vec<(usize, Option<bool>)> = (0..25).map(|i| if i == 12 || i == 0 { (0, Some(false)) } else { (1, Some(true)) }).collect();
+        let before = pick.clone();
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick[12], (1, Some(false)), "supported by its neighbours, still marked not mutual");
+        assert_eq!(pick[0], (0, Some(false)));
+        for i in (0..25).filter(|&i| i != 12) {
+            assert_eq!(pick[i], before[i], "query {i}");
+        }
+        // A tie goes to the better-ranked: both candidates of the middle query right.
+        fwd[24] = right(net[12]);
+        fwd[25] = cand(right(net[12]).refined[0] + 1.0, right(net[12]).refined[1]);
+        pick[12] = (0, Some(false));
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick[12], (0, Some(false)));
+    }
+
+    /// One of three mutual neighbours supports the second candidate, so the top-ranked
+    /// stays; two of three move it.
+    #[test]
+    fn neighbour_support_needs_half_the_neighbours() {
+        let net: Vec<[usize; 2]> = vec![[50, 50], [54, 50], [50, 54], [46, 50]];
+        let mut fwd = vec![cand(0.0, 0.0), cand(84.0, 50.0)];
+        fwd.extend([cand(0.0, 0.0), cand(84.0, 50.0)]);
+        fwd.extend([cand(0.0, 0.0), cand(200.0, 200.0)]);
+        fwd.extend([cand(0.0, 0.0), cand(150.0, 10.0)]);
+        let mut pick = vec![(0, Some(false)), (1, Some(true)), (1, Some(true)), (1, Some(true))];
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick[0], (0, Some(false)));
+        fwd[5] = cand(80.0, 54.0);
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick[0], (1, Some(false)));
+    }
+
+    /// Neighbours farther than the radius do not vote, however many agree.
+    #[test]
+    fn neighbour_support_ignores_queries_beyond_its_radius() {
+        let r = SUPPORT_RADIUS as usize;
+        let net: Vec<[usize; 2]> = vec![[100, 100], [100 + r + 1, 100], [100, 100 + r + 1], [99 - r, 100]];
+        let mut fwd = vec![cand(5.0, 5.0), cand(100.0, 100.0)];
+        for _ in 1..4 {
+            fwd.extend([cand(0.0, 0.0), cand(100.0, 100.0)]);
+        }
+        let mut pick = vec![(0, Some(false)), (1, Some(true)), (1, Some(true)), (1, Some(true))];
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick[0], (0, Some(false)));
+        // One step closer, one neighbour votes.
+        let mut net = net;
+        net[1][0] -= 1;
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick[0], (1, Some(false)));
+    }
 }
