@@ -116,10 +116,10 @@ fn mutual_check_keeps_the_best_candidate_that_matches_back() {
 }
 
 #[test]
-fn neighbour_support_moves_unmatched_queries_toward_the_truth() {
+fn neighbour_support_moves_queries_toward_the_truth() {
     use sam_runtime::eval::{datasets::read_homography, geometry::apply};
     use sam_runtime::pipeline::{MatchOptions, Matcher};
-    let with = |neighbour_support| Matcher::<f32>::embedded(MatchOptions { mutual: true, neighbour_support, ..Default::default() }).unwrap();
+    let with = |mutual, neighbour_support| Matcher::<f32>::embedded(MatchOptions { mutual, neighbour_support, ..Default::default() }).unwrap();
     let (x0, y0) = (100u32, 80u32);
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap().crop_imm(x0, y0, 560, 440);
     let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
@@ -127,7 +127,7 @@ fn neighbour_support_moves_unmatched_queries_toward_the_truth() {
     // The ground truth in the crops' pixels.
     let truth = |p: [f32; 2]| apply(&h, [(p[0] + x0 as f32) as f64, (p[1] + y0 as f32) as f64]).map(|t| [t[0] as f32 - x0 as f32, t[1] as f32 - y0 as f32]);
     let right = |m: &Match| truth(m.source).is_some_and(|t| (t[0] - m.target[0]).hypot(t[1] - m.target[1]) <= 5.0);
-    let (off, on) = (with(false).match_grid(&src, &tgt, 8).unwrap(), with(true).match_grid(&src, &tgt, 8).unwrap());
+    let (off, on) = (with(true, false).match_grid(&src, &tgt, 8).unwrap(), with(true, true).match_grid(&src, &tgt, 8).unwrap());
     let (mut changed, mut right_off, mut right_on) = (0, 0, 0);
     for (i, (a, b)) in off.matches.iter().zip(&on.matches).enumerate() {
         if a.mutual == Some(true) {
@@ -142,4 +142,10 @@ fn neighbour_support_moves_unmatched_queries_toward_the_truth() {
     eprintln!("{changed} of {} unmatched queries changed; within 5 px of the truth: {right_off} before, {right_on} after", off.matches.iter().filter(|m| m.mutual == Some(false)).count());
     assert!(changed > 0, "the support never changed a pick");
     assert!(right_on > 2 * right_off, "{right_on} right after against {right_off} before, of {changed}");
+    // Without the mutual check every query may move, by every neighbour's vote.
+    let (off, on) = (with(false, false).match_grid(&src, &tgt, 8).unwrap(), with(false, true).match_grid(&src, &tgt, 8).unwrap());
+    let moved: Vec<(&Match, &Match)> = off.matches.iter().zip(&on.matches).filter(|(a, b)| a != b).collect();
+    let (a, b) = (moved.iter().filter(|m| right(m.0)).count(), moved.iter().filter(|m| right(m.1)).count());
+    eprintln!("without the check {} of {} queries changed; within 5 px of the truth: {a} before, {b} after", moved.len(), off.matches.len());
+    assert!(!moved.is_empty() && b > 2 * a, "{b} right after against {a} before, of {}", moved.len());
 }

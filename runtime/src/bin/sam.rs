@@ -177,8 +177,9 @@ struct MatchArgs {
     /// (sam-tiny: 5) every candidate is matched back and the best that lands is kept.
     #[arg(long)]
     mnn: bool,
-    /// With the mutual check: leave a query none of whose candidates matches back at its
-    /// best-ranked candidate, instead of the one most of its mutual neighbours agree with.
+    /// Keep each query's best-ranked candidate (of those the mutual check allows) instead
+    /// of the one most of its neighbours agree with (with --mnn: only for queries none of
+    /// whose candidates matches back, by their mutual neighbours' votes).
     #[arg(long)]
     no_support: bool,
     /// Weights (safetensors); default: the model compiled into the binary.

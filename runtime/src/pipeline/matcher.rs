@@ -44,6 +44,8 @@ pub struct Match {
     /// tolerance of the query. With several refinement candidates, the match is the best
     /// (by logit) of those that do; when none does, the best of all, or with
     /// [`MatchOptions::neighbour_support`] the one most mutual neighbours agree with.
+    /// Without the check, the best by logit, or with the support the one most neighbours
+    /// agree with.
     pub mutual: Option<bool>,
 }
 
@@ -72,10 +74,11 @@ pub struct MatchOptions {
     /// 0.342, 128: 0.479 / 0.384 (random context hurts once enough real queries are
     /// there); 256: 0.515. 0 never fills.
     pub fill_below: usize,
-    /// With the mutual check and several refinement candidates: a query none of whose
-    /// candidates matches back takes the candidate most of its mutual neighbours agree with
-    /// (see [`neighbour_support`]); it stays marked not mutual, so what the mutual matches
-    /// feed (homography, pose) does not change.
+    /// With several refinement candidates: a query takes the candidate most of its
+    /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
+    /// queries none of whose candidates matches back, by their mutual neighbours' votes;
+    /// they stay marked not mutual, so what the mutual matches feed (homography, pose)
+    /// does not change. Without it, every query, by every neighbour's best-ranked match.
     pub neighbour_support: bool,
 }
 
@@ -189,9 +192,9 @@ impl<E: Elem> Matcher<E> {
                     None => (0, Some(false)),
                 };
             }
-            if self.opts.neighbour_support && per > 1 {
-                neighbour_support(&net, &fwd, per, &mut pick);
-            }
+        }
+        if self.opts.neighbour_support && per > 1 {
+            neighbour_support(&net, &fwd, per, &mut pick);
         }
         let matches = queries
             .iter()
@@ -243,32 +246,36 @@ const SUPPORT_RADIUS: f32 = 16.0;
 /// One token cell: the matches' own error.
 const SUPPORT_SLACK: f32 = 4.0;
 
-/// For each query with no mutual candidate (`pick` `(0, Some(false))`): the candidate that
-/// the most mutual neighbours support, ties to the better-ranked, if at least half of them
-/// do. A mutual neighbour `n` at distance `d` from query `i` supports a candidate within
-/// `d + 4` target network pixels of `n`'s match: where `i`'s match lies if the pair's
-/// local scale is at most `1 + 4 / d`, under any rotation. Not the paper's: it uses the smoothness of the
-/// pair's motion, as GMS (Bian et al., CVPR 2017) filters matches by their neighbours'
-/// support. Neighbours are found through buckets of the radius' size. The constants were
-/// chosen on synthetic pairs of photographs never trained on (dense queries,
-/// `examples/synth_probe` with `SYNTH_PER_PAIR=4800`): queries with no mutual candidate
-/// within 5 px of the truth, of 36,719: 13,832 without, 14,735 with `2d + 4` and any
-/// support, 16,336 with `d + 4` and half the neighbours (`d / 2 + 4`: 12,551, worse than
-/// none: it favours the neighbour's own match); an affine fit to the neighbours: 15,929.
+/// Each query that may move (with the mutual check, those with no mutual candidate,
+/// `pick` `(0, Some(false))`; without it, every query, `(0, None)`) takes the candidate
+/// that the most of its voting neighbours support, ties to the better-ranked, if at least
+/// half of them do. Voters: the mutual queries, or without the check every query, with the
+/// pick each had before this pass. A voter `n` at distance `d` from query `i` supports a
+/// candidate within `d + 4` target network pixels of `n`'s match: where `i`'s match lies
+/// if the pair's local scale is at most `1 + 4 / d`, under any rotation. Not the paper's:
+/// it uses the smoothness of the pair's motion, as GMS (Bian et al., CVPR 2017) filters
+/// matches by their neighbours' support. Neighbours are found through buckets of the
+/// radius' size. The constants were chosen with the mutual check on synthetic pairs of
+/// photographs never trained on (dense queries, `examples/synth_probe` with
+/// `SYNTH_PER_PAIR=4800`): queries with no mutual candidate within 5 px of the truth, of
+/// 36,719: 13,832 without, 14,735 with `2d + 4` and any support, 16,336 with `d + 4` and
+/// half the neighbours (`d / 2 + 4`: 12,551, worse than none: it favours the neighbour's
+/// own match); an affine fit to the neighbours: 15,929.
 fn neighbour_support(net: &[[usize; 2]], fwd: &[Candidate], per: usize, pick: &mut [(usize, Option<bool>)]) {
     let r = SUPPORT_RADIUS;
     let key = |q: [usize; 2]| ((q[0] as f32 / r) as usize, (q[1] as f32 / r) as usize);
     let (bw, bh) = net.iter().fold((1, 1), |(w, h), &q| (w.max(key(q).0 + 1), h.max(key(q).1 + 1)));
     let mut buckets: Vec<Vec<usize>> = vec![Vec::new(); bw * bh];
     for (n, &q) in net.iter().enumerate() {
-        if pick[n].1 == Some(true) {
+        if pick[n].1 != Some(false) {
             buckets[key(q).1 * bw + key(q).0].push(n);
         }
     }
     let dist = |a: [f32; 2], b: [f32; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
     let fl = |q: [usize; 2]| [q[0] as f32, q[1] as f32];
+    let mut moves = Vec::new();
     for (i, &q) in net.iter().enumerate() {
-        if pick[i].1 != Some(false) {
+        if pick[i].1 == Some(true) {
             continue;
         }
         let (kx, ky) = key(q);
@@ -278,7 +285,7 @@ fn neighbour_support(net: &[[usize; 2]], fwd: &[Candidate], per: usize, pick: &m
             for bx in kx.saturating_sub(1)..(kx + 2).min(bw) {
                 for &n in &buckets[by * bw + bx] {
                     let d = dist(fl(q), fl(net[n]));
-                    if d > r {
+                    if n == i || d > r {
                         continue;
                     }
                     voters += 1;
@@ -291,13 +298,15 @@ fn neighbour_support(net: &[[usize; 2]], fwd: &[Candidate], per: usize, pick: &m
                 }
             }
         }
-        // The first of the most supported (the best-ranked among ties), if at least half
-        // the mutual neighbours support it. Votes come from mutual queries only, which keep
-        // their pick, so the order queries are visited in does not matter.
+        // The first of the most supported: the best-ranked among ties.
         let best = (0..per).fold(0, |b, j| if support[j] > support[b] { j } else { b });
-        if 2 * support[best] >= voters {
-            pick[i].0 = best;
+        if best != 0 && 2 * support[best] >= voters {
+            moves.push((i, best));
         }
+    }
+    // After the pass: votes read the picks as they were.
+    for (i, j) in moves {
+        pick[i].0 = j;
     }
 }
 
@@ -370,6 +379,28 @@ mod tests {
         fwd[5] = cand(80.0, 54.0);
         neighbour_support(&net, &fwd, 2, &mut pick);
         assert_eq!(pick[0], (1, Some(false)));
+    }
+
+    /// Without the mutual check every query votes with its pick before the pass and may
+    /// move: a row of five queries moved by (+30, 0), the middle one's best-ranked
+    /// candidate wrong, the others right; a voter does not vote for itself.
+    #[test]
+    fn without_the_mutual_check_every_query_votes_and_may_move() {
+        let net: Vec<[usize; 2]> = (0..5).map(|i| [40 + 4 * i, 40]).collect();
+        let mut fwd = Vec::new();
+        for (i, &q) in net.iter().enumerate() {
+            let right = cand(q[0] as f32 + 30.0, q[1] as f32);
+            fwd.extend(if i == 2 { [cand(150.0, 150.0), right] } else { [right, cand(0.0, 100.0)] });
+        }
+        let mut pick = vec![(0, None); 5];
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick, vec![(0, None), (0, None), (1, None), (0, None), (0, None)]);
+        // Two wrong in the middle: each sees three right voters of four, so both move.
+        fwd[2] = cand(150.0, 150.0);
+        fwd[3] = cand(41.0 + 30.0 + 3.0, 40.0);
+        let mut pick = vec![(0, None); 5];
+        neighbour_support(&net, &fwd, 2, &mut pick);
+        assert_eq!(pick, vec![(0, None), (1, None), (1, None), (0, None), (0, None)]);
     }
 
     /// Neighbours farther than the radius do not vote, however many agree.
