@@ -176,7 +176,9 @@ impl<E: Elem> Matcher<E> {
         let (per, fwd) = self.run(&net, false)?;
         // Which candidate each query keeps: the best by logit, or with the mutual check the
         // best whose back-match lands within the tolerance (every candidate is matched
-        // back, so `refinement.candidates = k` costs k times the back pass).
+        // back, so `refinement.candidates = k` costs k times the back pass); then, with the
+        // neighbour support, the one its neighbours agree with where the first rule left
+        // the query unverified.
         let mut pick: Vec<(usize, Option<bool>)> = vec![(0, None); queries.len()];
         if self.opts.mutual {
             let back_q: Vec<[usize; 2]> =
