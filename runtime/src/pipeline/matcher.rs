@@ -266,22 +266,24 @@ const SUPPORT_SLACK: f32 = 4.0;
 fn neighbour_support(net: &[[usize; 2]], fwd: &[Candidate], per: usize, pick: &mut [(usize, Option<bool>)]) {
     let r = SUPPORT_RADIUS;
     let key = |q: [usize; 2]| ((q[0] as f32 / r) as usize, (q[1] as f32 / r) as usize);
-    let (bw, bh) = net.iter().fold((1, 1), |(w, h), &q| (w.max(key(q).0 + 1), h.max(key(q).1 + 1)));
+    let (bw, bh) = net.iter().map(|&q| key(q)).fold((1, 1), |(w, h), (x, y)| (w.max(x + 1), h.max(y + 1)));
     let mut buckets: Vec<Vec<usize>> = vec![Vec::new(); bw * bh];
     for (n, &q) in net.iter().enumerate() {
         if pick[n].1 != Some(false) {
-            buckets[key(q).1 * bw + key(q).0].push(n);
+            let (x, y) = key(q);
+            buckets[y * bw + x].push(n);
         }
     }
     let dist = |a: [f32; 2], b: [f32; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
     let fl = |q: [usize; 2]| [q[0] as f32, q[1] as f32];
     let mut moves = Vec::new();
+    let mut support = vec![0u32; per];
     for (i, &q) in net.iter().enumerate() {
         if pick[i].1 == Some(true) {
             continue;
         }
         let (kx, ky) = key(q);
-        let mut support = vec![0u32; per];
+        support.fill(0);
         let mut voters = 0u32;
         for by in ky.saturating_sub(1)..(ky + 2).min(bh) {
             for bx in kx.saturating_sub(1)..(kx + 2).min(bw) {
