@@ -11,7 +11,7 @@
 //! queries; `SYNTH_PER_PAIR=N`: N queries a pair instead of 256 (4800 is the density of
 //! `sam eval`'s grid); `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`; `SYNTH_MUTUAL=1`: with
 //! the mutual check, which chooses among the refinement candidates; `SYNTH_SUPPORT=0`:
-//! without `MatchOptions::neighbour_support`)
+//! without `MatchOptions::neighbour_support`; `SYNTH_PREWARP=0`: without `MatchOptions::prewarp`)
 use image::{DynamicImage, GrayImage, RgbImage};
 use sam_runtime::eval::metrics::{ma, MA_ETAS};
 use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -28,6 +28,7 @@ fn main() {
     let opts_mutual = std::env::var("SYNTH_MUTUAL").is_ok_and(|v| v == "1");
     opts.mutual = opts_mutual;
     opts.neighbour_support = !std::env::var("SYNTH_SUPPORT").is_ok_and(|v| v == "0");
+    opts.prewarp = !std::env::var("SYNTH_PREWARP").is_ok_and(|v| v == "0");
     if let Ok(v) = std::env::var("SYNTH_FILL_BELOW") {
         opts.fill_below = v.parse().expect("a count");
     }

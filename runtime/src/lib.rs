@@ -27,6 +27,8 @@ pub mod bench;
 pub mod engine;
 #[cfg(feature = "eval")]
 pub mod eval;
+#[cfg(feature = "geometry")]
+pub mod geometry;
 pub mod kernels;
 pub mod pipeline;
 #[cfg(feature = "reference")]

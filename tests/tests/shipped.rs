@@ -82,7 +82,7 @@ fn mutual_check_keeps_the_best_candidate_that_matches_back() {
     let (spec, _) = default_model().unwrap();
     assert_eq!(spec.refinement.candidates, 5, "the shipped spec re-ranks five candidates");
     // Without the neighbour support (next test), which changes the unmatched queries' picks.
-    let with = |mutual| Matcher::<f32>::embedded(MatchOptions { mutual, neighbour_support: false, ..Default::default() }).unwrap();
+    let with = |mutual| Matcher::<f32>::embedded(MatchOptions { mutual, neighbour_support: false, prewarp: false, ..Default::default() }).unwrap();
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap().crop_imm(100, 80, 560, 440);
     let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
     let plain = with(false).match_grid(&src, &tgt, 12).unwrap();
@@ -119,7 +119,7 @@ fn mutual_check_keeps_the_best_candidate_that_matches_back() {
 fn neighbour_support_moves_queries_toward_the_truth() {
     use sam_runtime::eval::{datasets::read_homography, geometry::apply};
     use sam_runtime::pipeline::{MatchOptions, Matcher};
-    let with = |mutual, neighbour_support| Matcher::<f32>::embedded(MatchOptions { mutual, neighbour_support, ..Default::default() }).unwrap();
+    let with = |mutual, neighbour_support| Matcher::<f32>::embedded(MatchOptions { mutual, neighbour_support, prewarp: false, ..Default::default() }).unwrap();
     let (x0, y0) = (100u32, 80u32);
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap().crop_imm(x0, y0, 560, 440);
     let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
@@ -149,3 +149,26 @@ fn neighbour_support_moves_queries_toward_the_truth() {
     eprintln!("without the check {} of {} queries changed; within 5 px of the truth: {a} before, {b} after", moved.len(), off.matches.len());
     assert!(!moved.is_empty() && b > 2 * a, "{b} right after against {a} before, of {}", moved.len());
 }
+
+#[test]
+fn prewarp_matches_graf_again_aligned_and_gets_more_right() {
+    use sam_runtime::eval::{datasets::read_homography, geometry::apply};
+    use sam_runtime::pipeline::{MatchOptions, Matcher, Matches};
+    let with = |prewarp| Matcher::<f32>::embedded(MatchOptions { mutual: true, prewarp, ..Default::default() }).unwrap();
+    let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
+    let (src, tgt) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let h = read_homography(&common::data_dir().join("homography/graf/H_1_2")).unwrap();
+    let right = |m: &Match| apply(&h, [m.source[0] as f64, m.source[1] as f64]).is_some_and(|t| (t[0] as f32 - m.target[0]).hypot(t[1] as f32 - m.target[1]) <= 5.0);
+    let count = |ms: &Matches| (ms.matches.iter().filter(|m| m.mutual == Some(true)).count(), ms.matches.iter().filter(|m| right(m)).count());
+    let (off, on) = (with(false).match_grid(&src, &tgt, 8).unwrap(), with(true).match_grid(&src, &tgt, 8).unwrap());
+    let ((mo, ro), (mn, rn)) = (count(&off), count(&on));
+    eprintln!("of {} queries: mutual {mo} -> {mn}, within 5 px of the truth {ro} -> {rn}", off.matches.len());
+    assert_eq!(on.matches.len(), off.matches.len());
+    assert!(on.matches.iter().zip(&off.matches).all(|(a, b)| a.source == b.source));
+    assert!(mn > mo, "the second pass is kept only with more mutual matches");
+    assert!(rn * 4 > ro * 5, "{rn} right with the prewarp against {ro} without");
+    // Ten queries: too few mutual matches for a homography, so the first pass stands.
+    let q: Vec<[f32; 2]> = (0..10).map(|i| [100.0 + 50.0 * i as f32, 300.0]).collect();
+    assert_eq!(with(true).match_points(&src, &tgt, &q).unwrap(), with(false).match_points(&src, &tgt, &q).unwrap());
+}
+

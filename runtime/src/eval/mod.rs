@@ -11,7 +11,7 @@
 //! predictions) by RANSAC at 3 px; mean corner error; AUC@3/5/10.
 
 pub mod datasets;
-pub mod geometry;
+pub use crate::geometry;
 pub mod metrics;
 
 use std::collections::BTreeMap;

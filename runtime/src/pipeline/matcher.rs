@@ -80,11 +80,31 @@ pub struct MatchOptions {
     /// they stay marked not mutual, so what the mutual matches feed (homography, pose)
     /// does not change. Without it, every query, by every neighbour's best-ranked match.
     pub neighbour_support: bool,
+    /// With the mutual check: match again with one image warped into the other's frame by
+    /// the homography (RANSAC, 3 px) of the first pass's mutual matches, in both
+    /// directions (the target into the source's frame, the source into the target's), and
+    /// keep whichever of the three passes has the most mutual matches. Not the paper's:
+    /// the matcher, trained on near-centred warps, matches a pair far better once it is
+    /// roughly aligned (a guided second pass, as coarse-to-fine matchers re-match after a
+    /// global fit); the homography is only a prior, so a non-planar scene still gains
+    /// where it is roughly planar. Three passes' cost; nothing happens without a
+    /// homography of at least 16 inliers. Needs the `geometry` feature (the estimator).
+    #[cfg(feature = "geometry")]
+    pub prewarp: bool,
 }
 
 impl Default for MatchOptions {
     fn default() -> Self {
-        MatchOptions { engine: EngineOptions::default(), mutual: false, mutual_px: 5.0, shuffle_seed: 0, fill_below: 48, neighbour_support: true }
+        MatchOptions {
+            engine: EngineOptions::default(),
+            mutual: false,
+            mutual_px: 5.0,
+            shuffle_seed: 0,
+            fill_below: 48,
+            neighbour_support: true,
+            #[cfg(feature = "geometry")]
+            prewarp: true,
+        }
     }
 }
 
@@ -158,6 +178,98 @@ impl<E: Elem> Matcher<E> {
 
     /// Each query's correspondent in the target.
     pub fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
+        let first = self.match_once(source, target, queries)?;
+        #[cfg(feature = "geometry")]
+        if self.opts.prewarp && self.opts.mutual {
+            if let Some(second) = self.prewarped(source, target, queries, &first)? {
+                return Ok(second);
+            }
+        }
+        Ok(first)
+    }
+
+    /// The second pass of [`MatchOptions::prewarp`]: from the homography `h` of the first
+    /// pass's mutual matches, the pair matched again twice, once with the target warped
+    /// into the source's frame and once with the source warped into the target's; the one
+    /// with the most mutual matches is kept, if it has more than the first pass. `None`
+    /// where there is no homography or neither has more.
+    #[cfg(feature = "geometry")]
+    fn prewarped(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: &Matches) -> Result<Option<Matches>, MatchError> {
+        use crate::geometry::{find_homography, RansacOptions};
+        let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
+            first.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
+        let Some((h, inliers)) = find_homography(&s, &t, &RansacOptions::default()) else { return Ok(None) };
+        let Some(h_inv) = invert(&h) else { return Ok(None) };
+        if inliers.iter().filter(|&&b| b).count() < PREWARP_MIN_INLIERS {
+            return Ok(None);
+        }
+        let mutual = |m: &Matches| m.matches.iter().filter(|m| m.mutual == Some(true)).count();
+        let mut best: Option<Matches> = None;
+        for in_target in [false, true] {
+            let m = self.warped_pass(source, target, queries, first, &h, &h_inv, in_target)?;
+            if mutual(&m) > best.as_ref().map_or(mutual(first), mutual) {
+                best = Some(m);
+            }
+        }
+        Ok(best)
+    }
+
+    /// One pass of [`prewarped`](Self::prewarped). In the source's frame: the target
+    /// resampled through `h`, the queries as they are, the matches mapped by `h`. In the
+    /// target's frame: the source resampled through `h_inv`, the queries moved by `h` (those
+    /// it moves outside the target keep `first`'s match), the matches as they are, at the
+    /// target's own resolution.
+    #[cfg(feature = "geometry")]
+    fn warped_pass(
+        &mut self,
+        source: &DynamicImage,
+        target: &DynamicImage,
+        queries: &[[f32; 2]],
+        first: &Matches,
+        h: &[f64; 9],
+        h_inv: &[f64; 9],
+        in_target: bool,
+    ) -> Result<Matches, MatchError> {
+        use crate::geometry::apply;
+        let to_f32 = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
+        let mut out = first.clone();
+        if !in_target {
+            let warped = warp(target, h, source.width(), source.height());
+            let second = self.match_once(source, &warped, queries)?;
+            for (m, o) in second.matches.iter().zip(out.matches.iter_mut()) {
+                if let (Some(t), Some(c)) = (apply(h, f64x2(m.target)), apply(h, f64x2(m.coarse))) {
+                    *o = Match { target: to_f32(t), coarse: to_f32(c), ..*m };
+                }
+            }
+            return Ok(out);
+        }
+        let (tw, th) = (target.width(), target.height());
+        let (mut moved, mut which) = (Vec::new(), Vec::new());
+        for (i, &q) in queries.iter().enumerate() {
+            if let Some([x, y]) = apply(h, f64x2(q)) {
+                if x >= 0.0 && y >= 0.0 && x < tw as f64 && y < th as f64 {
+                    moved.push([x as f32, y as f32]);
+                    which.push(i);
+                }
+            }
+        }
+        let warped = warp(source, h_inv, tw, th);
+        let second = self.match_once(&warped, target, &moved)?;
+        // A moved query runs at its nearest network pixel: its match moves by the rest
+        // (the warped source is in the target's frame, the local scale about one).
+        let size = self.spec().input_size(tw as usize, th as usize).map_err(|e| ImageError::Size { path: "target".into(), source: e })?;
+        let (sx, sy) = (tw as f32 / size.width as f32, th as f32 / size.height as f32);
+        let snap = |v: f32, s: f32, n: usize| (v / s).round().min((n - 1) as f32) * s;
+        for (m, &i) in second.matches.iter().zip(&which) {
+            let [x, y] = m.source;
+            let d = [x - snap(x, sx, size.width), y - snap(y, sy, size.height)];
+            out.matches[i] = Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m };
+        }
+        Ok(out)
+    }
+
+    /// One pass: each query's correspondent in the target.
+    fn match_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
         let spec = self.engine.spec().clone();
         let ps = prepare(&spec, source, "source")?;
         let pt = prepare(&spec, target, "target")?;
@@ -314,6 +426,64 @@ fn neighbour_support(net: &[[usize; 2]], fwd: &[Candidate], per: usize, pick: &m
     }
 }
 
+/// The inverse of a row-major 3×3 homography, `None` if singular.
+pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
+    let m = h;
+    let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6]);
+    if det.abs() < 1e-15 {
+        return None;
+    }
+    let inv = [
+        m[4] * m[8] - m[5] * m[7],
+        m[2] * m[7] - m[1] * m[8],
+        m[1] * m[5] - m[2] * m[4],
+        m[5] * m[6] - m[3] * m[8],
+        m[0] * m[8] - m[2] * m[6],
+        m[2] * m[3] - m[0] * m[5],
+        m[3] * m[7] - m[4] * m[6],
+        m[1] * m[6] - m[0] * m[7],
+        m[0] * m[4] - m[1] * m[3],
+    ];
+    Some(inv.map(|v| v / det))
+}
+
+/// The fewest RANSAC inliers whose homography [`MatchOptions::prewarp`] warps by.
+#[cfg(feature = "geometry")]
+const PREWARP_MIN_INLIERS: usize = 16;
+
+/// `img` resampled (bilinear, black outside, as the training pairs) into a `width × height`
+/// image whose pixel `p` shows `img` at `h(p)`.
+#[cfg(feature = "geometry")]
+fn warp(img: &DynamicImage, h: &[f64; 9], width: u32, height: u32) -> DynamicImage {
+    let img = img.to_rgb8();
+    let (tw, th) = (img.width() as f64, img.height() as f64);
+    let mut out = image::RgbImage::new(width, height);
+    for (x, y, px) in out.enumerate_pixels_mut() {
+        let (xf, yf) = (x as f64, y as f64);
+        let w = h[6] * xf + h[7] * yf + h[8];
+        let (u, v) = ((h[0] * xf + h[1] * yf + h[2]) / w, (h[3] * xf + h[4] * yf + h[5]) / w);
+        if !(u >= 0.0 && v >= 0.0 && u <= tw - 1.0 && v <= th - 1.0) {
+            continue;
+        }
+        let (x0, y0) = (u.floor() as u32, v.floor() as u32);
+        let (x1, y1) = ((x0 + 1).min(img.width() - 1), (y0 + 1).min(img.height() - 1));
+        let (fx, fy) = (u - x0 as f64, v - y0 as f64);
+        let p = |xx, yy| img.get_pixel(xx, yy).0;
+        let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
+        for k in 0..3 {
+            let top = a[k] as f64 * (1.0 - fx) + b[k] as f64 * fx;
+            let bot = c[k] as f64 * (1.0 - fx) + d[k] as f64 * fx;
+            px.0[k] = (top * (1.0 - fy) + bot * fy).round() as u8;
+        }
+    }
+    DynamicImage::ImageRgb8(out)
+}
+
+#[cfg(feature = "geometry")]
+fn f64x2(p: [f32; 2]) -> [f64; 2] {
+    [p[0] as f64, p[1] as f64]
+}
+
 /// Original pixels → the network input's integer pixel (nearest, clamped).
 fn to_network(q: [f32; 2], p: &Prepared) -> [usize; 2] {
     let x = (q[0] as f64 / p.scale_x).round().max(0.0) as usize;
@@ -424,5 +594,34 @@ mod tests {
         net[1][0] -= 1;
         neighbour_support(&net, &fwd, 2, &mut pick);
         assert_eq!(pick[0], (1, Some(false)));
+    }
+
+    #[cfg(feature = "geometry")]
+    #[test]
+    fn warp_by_a_translation_moves_every_pixel_and_blacks_out_the_rest() {
+        let img = image::RgbImage::from_fn(9, 7, |x, y| image::Rgb([(10 * x + y) as u8, (3 * y) as u8, 200]));
+        // Pixel p shows the image at p + (2, 1).
+        let h = [1.0, 0.0, 2.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0];
+        let out = warp(&DynamicImage::ImageRgb8(img.clone()), &h, 8, 8).to_rgb8();
+        assert_eq!((out.width(), out.height()), (8, 8));
+        for (x, y, p) in out.enumerate_pixels() {
+            let want = if x + 2 < 9 && y + 1 < 7 { *img.get_pixel(x + 2, y + 1) } else { image::Rgb([0, 0, 0]) };
+            assert_eq!(*p, want, "({x}, {y})");
+        }
+        // Half a pixel: the mean of two neighbours.
+        let h = [1.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let out = warp(&DynamicImage::ImageRgb8(img.clone()), &h, 8, 7).to_rgb8();
+        assert_eq!(out.get_pixel(3, 2).0[0], (32 + 42) / 2);
+    }
+
+    #[test]
+    fn invert_undoes_a_homography_and_refuses_a_singular_one() {
+        let h = [0.9, 0.05, 12.0, -0.04, 1.1, -7.0, 1e-4, -2e-4, 1.0];
+        let g = invert(&h).unwrap();
+        for (r, c) in (0..3).flat_map(|r| (0..3).map(move |c| (r, c))) {
+            let v: f64 = (0..3).map(|k| h[r * 3 + k] * g[k * 3 + c]).sum();
+            assert!((v - f64::from(u8::from(r == c))).abs() < 1e-12, "({r}, {c}) {v}");
+        }
+        assert!(invert(&[1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.0, 0.0, 1.0]).is_none());
     }
 }

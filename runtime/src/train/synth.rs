@@ -8,6 +8,7 @@ use std::path::Path;
 use image::RgbImage;
 use sam_spec::{Color, Spec};
 
+pub use crate::pipeline::invert;
 use crate::weights::SplitMix;
 
 /// The photographs, downsized once (longer side at most 800).
@@ -112,26 +113,6 @@ pub fn from_points(from: &[(f64, f64); 4], to: &[(f64, f64); 4]) -> Option<Homog
     }
     h[8] = 1.0;
     Some(h)
-}
-
-pub fn invert(h: &Homography) -> Option<Homography> {
-    let m = h;
-    let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6]);
-    if det.abs() < 1e-15 {
-        return None;
-    }
-    let inv = [
-        m[4] * m[8] - m[5] * m[7],
-        m[2] * m[7] - m[1] * m[8],
-        m[1] * m[5] - m[2] * m[4],
-        m[5] * m[6] - m[3] * m[8],
-        m[0] * m[8] - m[2] * m[6],
-        m[2] * m[3] - m[0] * m[5],
-        m[3] * m[7] - m[4] * m[6],
-        m[1] * m[6] - m[0] * m[7],
-        m[0] * m[4] - m[1] * m[3],
-    ];
-    Some(inv.map(|v| v / det))
 }
 
 fn sample(img: &RgbImage, x: f64, y: f64) -> Option<[f32; 3]> {
