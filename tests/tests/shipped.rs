@@ -167,8 +167,33 @@ fn prewarp_matches_graf_again_aligned_and_gets_more_right() {
     assert!(on.matches.iter().zip(&off.matches).all(|(a, b)| a.source == b.source));
     assert!(mn > mo, "the second pass is kept only with more mutual matches");
     assert!(rn * 4 > ro * 5, "{rn} right with the prewarp against {ro} without");
-    // Ten queries: too few mutual matches for a homography, so the first pass stands.
+    // Ten queries: too few mutual matches for a homography; the zoom hypotheses may still
+    // win, but only with more mutual matches than the first pass.
     let q: Vec<[f32; 2]> = (0..10).map(|i| [100.0 + 50.0 * i as f32, 300.0]).collect();
-    assert_eq!(with(true).match_points(&src, &tgt, &q).unwrap(), with(false).match_points(&src, &tgt, &q).unwrap());
+    let (on, off) = (with(true).match_points(&src, &tgt, &q).unwrap(), with(false).match_points(&src, &tgt, &q).unwrap());
+    assert!(on == off || count(&on).0 > count(&off).0, "{:?} against {:?}", count(&on), count(&off));
 }
 
+
+#[test]
+fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let with = |prewarp| Matcher::<f32>::embedded(MatchOptions { mutual: true, prewarp, ..Default::default() }).unwrap();
+    let src = load_image(common::data_dir().join("homography/graf/1.png")).unwrap();
+    // The target: the source shrunk to a third about its centre, on black; the first pass
+    // finds no alignment there, the zoom hypotheses do.
+    let (w, h) = (src.width(), src.height());
+    let small = src.resize_exact(w / 3, h / 3, image::imageops::FilterType::Triangle).to_rgb8();
+    let mut tgt = image::RgbImage::new(w, h);
+    let (x0, y0) = ((w - w / 3) / 2, (h - h / 3) / 2);
+    image::imageops::overlay(&mut tgt, &small, x0 as i64, y0 as i64);
+    let tgt = image::DynamicImage::ImageRgb8(tgt);
+    let right = |m: &Match| {
+        let t = [m.source[0] / 3.0 + x0 as f32, m.source[1] / 3.0 + y0 as f32];
+        (t[0] - m.target[0]).hypot(t[1] - m.target[1]) <= 5.0
+    };
+    let (off, on) = (with(false).match_grid(&src, &tgt, 8).unwrap(), with(true).match_grid(&src, &tgt, 8).unwrap());
+    let (ro, rn) = (off.matches.iter().filter(|m| right(m)).count(), on.matches.iter().filter(|m| right(m)).count());
+    eprintln!("of {} queries within 5 px of the truth: {ro} without the prewarp, {rn} with", off.matches.len());
+    assert!(rn > 2 * ro && rn * 3 > off.matches.len(), "{rn} right with the prewarp against {ro} without");
+}

@@ -83,12 +83,14 @@ pub struct MatchOptions {
     /// With the mutual check: match again with one image warped into the other's frame by
     /// the homography (RANSAC, 3 px) of the first pass's mutual matches, in both
     /// directions (the target into the source's frame, the source into the target's), and
-    /// keep whichever of the three passes has the most mutual matches. Not the paper's:
+    /// keep whichever of the three passes has the most mutual matches; where that keeps
+    /// nothing, the same from the pair matched at half and at twice the scale (the
+    /// target's central half zoomed, or the target shrunk). Not the paper's:
     /// the matcher, trained on near-centred warps, matches a pair far better once it is
     /// roughly aligned (a guided second pass, as coarse-to-fine matchers re-match after a
     /// global fit); the homography is only a prior, so a non-planar scene still gains
-    /// where it is roughly planar. Three passes' cost; nothing happens without a
-    /// homography of at least 16 inliers. Needs the `geometry` feature (the estimator).
+    /// where it is roughly planar. Three passes' cost, nine where the first gives no
+    /// alignment; a homography needs at least 16 inliers. Needs the `geometry` feature.
     #[cfg(feature = "geometry")]
     pub prewarp: bool,
 }
@@ -181,11 +183,37 @@ impl<E: Elem> Matcher<E> {
         let first = self.match_once(source, target, queries)?;
         #[cfg(feature = "geometry")]
         if self.opts.prewarp && self.opts.mutual {
-            if let Some(second) = self.prewarped(source, target, queries, &first)? {
-                return Ok(second);
-            }
+            return self.prewarp_search(source, target, queries, first);
         }
         Ok(first)
+    }
+
+    /// [`MatchOptions::prewarp`]: the prewarp from the first pass, or where that is not
+    /// kept, from the pair matched under each of [`PREWARP_ZOOMS`] (the matcher, trained
+    /// on scale changes of 0.75-1.35, misses a pair at half or twice the scale); the
+    /// result with the most mutual matches, the first pass where none has more.
+    #[cfg(feature = "geometry")]
+    fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Matches) -> Result<Matches, MatchError> {
+        if let Some(m) = self.prewarped(source, target, queries, &first)? {
+            return Ok(m);
+        }
+        let mutual = |m: &Matches| m.matches.iter().filter(|m| m.mutual == Some(true)).count();
+        let (cs, ct) = ([source.width() as f64 / 2.0, source.height() as f64 / 2.0], [target.width() as f64 / 2.0, target.height() as f64 / 2.0]);
+        let mut best = first;
+        for k in PREWARP_ZOOMS {
+            // Source pixel p sees the target at ct + k (p - cs).
+            let h = [k, 0.0, ct[0] - k * cs[0], 0.0, k, ct[1] - k * cs[1], 0.0, 0.0, 1.0];
+            let Some(h_inv) = invert(&h) else { continue };
+            let zoomed = self.warped_pass(source, target, queries, &best, &h, &h_inv, false)?;
+            let m = match self.prewarped(source, target, queries, &zoomed)? {
+                Some(m) => m,
+                None => zoomed,
+            };
+            if mutual(&m) > mutual(&best) {
+                best = m;
+            }
+        }
+        Ok(best)
     }
 
     /// The second pass of [`MatchOptions::prewarp`]: from the homography `h` of the first
@@ -446,6 +474,11 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
     ];
     Some(inv.map(|v| v / det))
 }
+
+/// The scales [`MatchOptions::prewarp`] tries where the first pass gives no alignment: the
+/// target's central half at twice the scale, and the target at half the scale.
+#[cfg(feature = "geometry")]
+const PREWARP_ZOOMS: [f64; 2] = [0.5, 2.0];
 
 /// The fewest RANSAC inliers whose homography [`MatchOptions::prewarp`] warps by.
 #[cfg(feature = "geometry")]
