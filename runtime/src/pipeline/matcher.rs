@@ -83,14 +83,14 @@ pub struct MatchOptions {
     /// With the mutual check: match again with one image warped into the other's frame by
     /// the homography (RANSAC, 3 px) of the first pass's mutual matches, in both
     /// directions (the target into the source's frame, the source into the target's), and
-    /// keep whichever of the three passes has the most mutual matches; where that keeps
-    /// nothing, the same from the pair matched at half and at twice the scale (the
-    /// target's central half zoomed, or the target shrunk). Not the paper's:
+    /// keep whichever of the three passes has the most mutual matches; where the first
+    /// pass gives no homography, the same from the pair matched at half and at twice the
+    /// scale (the target's central half zoomed, or the target shrunk). Not the paper's:
     /// the matcher, trained on near-centred warps, matches a pair far better once it is
     /// roughly aligned (a guided second pass, as coarse-to-fine matchers re-match after a
     /// global fit); the homography is only a prior, so a non-planar scene still gains
-    /// where it is roughly planar. Three passes' cost, nine where the first gives no
-    /// alignment; a homography needs at least 16 inliers. Needs the `geometry` feature.
+    /// where it is roughly planar. Three passes' cost, up to nine where the first gives
+    /// no homography (one needs 16 inliers). Needs the `geometry` feature.
     #[cfg(feature = "geometry")]
     pub prewarp: bool,
 }
@@ -188,14 +188,14 @@ impl<E: Elem> Matcher<E> {
         Ok(first)
     }
 
-    /// [`MatchOptions::prewarp`]: the prewarp from the first pass, or where that is not
-    /// kept, from the pair matched under each of [`PREWARP_ZOOMS`] (the matcher, trained
-    /// on scale changes of 0.75-1.35, misses a pair at half or twice the scale); the
-    /// result with the most mutual matches, the first pass where none has more.
+    /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography, or where
+    /// it has none, from the pair matched under each of [`PREWARP_ZOOMS`] (the matcher,
+    /// trained on scale changes of 0.75-1.35, misses a pair at half or twice the scale);
+    /// the result with the most mutual matches, the first pass where none has more.
     #[cfg(feature = "geometry")]
     fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Matches) -> Result<Matches, MatchError> {
-        if let Some(m) = self.prewarped(source, target, queries, &first)? {
-            return Ok(m);
+        if let Some((h, h_inv)) = alignment(&first) {
+            return Ok(self.prewarped(source, target, queries, &first, &h, &h_inv)?.unwrap_or(first));
         }
         let mutual = |m: &Matches| m.matches.iter().filter(|m| m.mutual == Some(true)).count();
         let (cs, ct) = ([source.width() as f64 / 2.0, source.height() as f64 / 2.0], [target.width() as f64 / 2.0, target.height() as f64 / 2.0]);
@@ -205,8 +205,8 @@ impl<E: Elem> Matcher<E> {
             let h = [k, 0.0, ct[0] - k * cs[0], 0.0, k, ct[1] - k * cs[1], 0.0, 0.0, 1.0];
             let Some(h_inv) = invert(&h) else { continue };
             let zoomed = self.warped_pass(source, target, queries, &best, &h, &h_inv, false)?;
-            let m = match self.prewarped(source, target, queries, &zoomed)? {
-                Some(m) => m,
+            let m = match alignment(&zoomed) {
+                Some((h, h_inv)) => self.prewarped(source, target, queries, &zoomed, &h, &h_inv)?.unwrap_or(zoomed),
                 None => zoomed,
             };
             if mutual(&m) > mutual(&best) {
@@ -217,24 +217,24 @@ impl<E: Elem> Matcher<E> {
     }
 
     /// The second pass of [`MatchOptions::prewarp`]: from the homography `h` of the first
-    /// pass's mutual matches, the pair matched again twice, once with the target warped
-    /// into the source's frame and once with the source warped into the target's; the one
-    /// with the most mutual matches is kept, if it has more than the first pass. `None`
-    /// where there is no homography or neither has more.
+    /// pass's mutual matches ([`alignment`]), the pair matched again twice, once with the
+    /// target warped into the source's frame and once with the source warped into the
+    /// target's; the one with the most mutual matches, `None` where neither has more than
+    /// the first pass.
     #[cfg(feature = "geometry")]
-    fn prewarped(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: &Matches) -> Result<Option<Matches>, MatchError> {
-        use crate::geometry::{find_homography, RansacOptions};
-        let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
-            first.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
-        let Some((h, inliers)) = find_homography(&s, &t, &RansacOptions::default()) else { return Ok(None) };
-        let Some(h_inv) = invert(&h) else { return Ok(None) };
-        if inliers.iter().filter(|&&b| b).count() < PREWARP_MIN_INLIERS {
-            return Ok(None);
-        }
+    fn prewarped(
+        &mut self,
+        source: &DynamicImage,
+        target: &DynamicImage,
+        queries: &[[f32; 2]],
+        first: &Matches,
+        h: &[f64; 9],
+        h_inv: &[f64; 9],
+    ) -> Result<Option<Matches>, MatchError> {
         let mutual = |m: &Matches| m.matches.iter().filter(|m| m.mutual == Some(true)).count();
         let mut best: Option<Matches> = None;
         for in_target in [false, true] {
-            let m = self.warped_pass(source, target, queries, first, &h, &h_inv, in_target)?;
+            let m = self.warped_pass(source, target, queries, first, h, h_inv, in_target)?;
             if mutual(&m) > best.as_ref().map_or(mutual(first), mutual) {
                 best = Some(m);
             }
@@ -475,7 +475,21 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
     Some(inv.map(|v| v / det))
 }
 
-/// The scales [`MatchOptions::prewarp`] tries where the first pass gives no alignment: the
+/// The homography (RANSAC, 3 px) of a pass's mutual matches and its inverse, if it has at
+/// least [`PREWARP_MIN_INLIERS`] inliers.
+#[cfg(feature = "geometry")]
+fn alignment(m: &Matches) -> Option<([f64; 9], [f64; 9])> {
+    use crate::geometry::{find_homography, RansacOptions};
+    let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
+        m.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
+    let (h, inliers) = find_homography(&s, &t, &RansacOptions::default())?;
+    if inliers.iter().filter(|&&b| b).count() < PREWARP_MIN_INLIERS {
+        return None;
+    }
+    Some((h, invert(&h)?))
+}
+
+/// The scales [`MatchOptions::prewarp`] tries where the first pass gives no homography: the
 /// target's central half at twice the scale, and the target at half the scale.
 #[cfg(feature = "geometry")]
 const PREWARP_ZOOMS: [f64; 2] = [0.5, 2.0];
