@@ -197,7 +197,6 @@ impl<E: Elem> Matcher<E> {
         if let Some((h, h_inv)) = alignment(&first) {
             return Ok(self.prewarped(source, target, queries, &first, &h, &h_inv)?.unwrap_or(first));
         }
-        let mutual = |m: &Matches| m.matches.iter().filter(|m| m.mutual == Some(true)).count();
         let (cs, ct) = ([source.width() as f64 / 2.0, source.height() as f64 / 2.0], [target.width() as f64 / 2.0, target.height() as f64 / 2.0]);
         let mut best = first;
         for k in PREWARP_ZOOMS {
@@ -209,7 +208,7 @@ impl<E: Elem> Matcher<E> {
                 Some((h, h_inv)) => self.prewarped(source, target, queries, &zoomed, &h, &h_inv)?.unwrap_or(zoomed),
                 None => zoomed,
             };
-            if mutual(&m) > mutual(&best) {
+            if mutual_count(&m) > mutual_count(&best) {
                 best = m;
             }
         }
@@ -231,11 +230,10 @@ impl<E: Elem> Matcher<E> {
         h: &[f64; 9],
         h_inv: &[f64; 9],
     ) -> Result<Option<Matches>, MatchError> {
-        let mutual = |m: &Matches| m.matches.iter().filter(|m| m.mutual == Some(true)).count();
         let mut best: Option<Matches> = None;
         for in_target in [false, true] {
             let m = self.warped_pass(source, target, queries, first, h, h_inv, in_target)?;
-            if mutual(&m) > best.as_ref().map_or(mutual(first), mutual) {
+            if mutual_count(&m) > best.as_ref().map_or(mutual_count(first), mutual_count) {
                 best = Some(m);
             }
         }
@@ -473,6 +471,12 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
         m[0] * m[4] - m[1] * m[3],
     ];
     Some(inv.map(|v| v / det))
+}
+
+/// How many of a pass's matches passed the mutual check: what the prewarp's passes compete on.
+#[cfg(feature = "geometry")]
+fn mutual_count(m: &Matches) -> usize {
+    m.matches.iter().filter(|m| m.mutual == Some(true)).count()
 }
 
 /// The homography (RANSAC, 3 px) of a pass's mutual matches and its inverse, if it has at
