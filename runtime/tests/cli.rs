@@ -158,3 +158,23 @@ fn cli_spec_without_weights_applies_to_the_compiled_in_model() {
     assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("compiled-in"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn cli_checks_every_output_path_before_the_work() {
+    let g = data_dir().join("homography/graf/1.png");
+    let g = g.to_str().unwrap();
+    // The source does not exist either: the output's error comes first, so it was checked
+    // before anything was read or matched.
+    let cases: [(&[&str], &str); 6] = [
+        (&["match", "/no/such.png", g, "--out", "/no/dir/m.json"], "folder /no/dir does not exist"),
+        (&["match", "/no/such.png", g, "--viz", "/tmp/m.bmpx"], "not an image format"),
+        (&["match", "/no/such.png", g, "--out", "/tmp"], "is a folder"),
+        (&["maps", "/no/such.png", g, "--query", "1,1", "--out", "/no/dir/m.png"], "folder /no/dir does not exist"),
+        (&["eval", "homography", "/no/such/root", "--json", "/no/dir/r.json"], "folder /no/dir does not exist"),
+        (&["bench", "--spec", "/no/such.toml", "--json", "/no/dir/b.json"], "folder /no/dir does not exist"),
+    ];
+    for (args, want) in cases {
+        let (ok, _, stderr) = sam(args);
+        assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains(want), "{args:?}: {stderr}");
+    }
+}

@@ -396,6 +396,29 @@ fn train(a: TrainArgs) -> Result<(), String> {
     save(&tr, &rows)
 }
 
+/// Checks an output path before the work that fills it (an evaluation takes minutes): its
+/// folder exists, it is not a folder itself nor read-only and, for a figure, its extension
+/// names an image format this build writes.
+fn writable(p: &std::path::Path, image: bool) -> Result<(), String> {
+    let dir = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => std::path::Path::new("."),
+    };
+    if !dir.is_dir() {
+        return Err(format!("{}: cannot write there, folder {} does not exist", p.display(), dir.display()));
+    }
+    if p.is_dir() {
+        return Err(format!("{}: is a folder, not a file", p.display()));
+    }
+    if std::fs::metadata(p).is_ok_and(|m| m.permissions().readonly()) {
+        return Err(format!("{}: is read-only", p.display()));
+    }
+    if image && !image::ImageFormat::from_path(p).is_ok_and(|f| f.writing_enabled()) {
+        return Err(format!("{}: not an image format this build writes (use .png)", p.display()));
+    }
+    Ok(())
+}
+
 fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut out = Vec::new();
@@ -436,38 +459,20 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     if !sam_runtime::variants().contains(&a.variant.as_str()) {
         return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
     }
+    if let Some(p) = &a.out {
+        writable(p, false)?;
+    }
+    if let Some(p) = &a.viz {
+        writable(p, true)?;
+    }
+    // Read before matching, like every input.
+    let truth = a.homography.as_ref().map(|h| sam_runtime::eval::datasets::read_homography(h).map_err(|e| e.to_string())).transpose()?;
     let src = load_image(&a.source).map_err(|e| e.to_string())?;
     let tgt = load_image(&a.target).map_err(|e| e.to_string())?;
     let (res, ms, what) = match a.variant.as_str() {
         "f16" => run_match::<sam_runtime::kernels::f16>(&a, &src, &tgt)?,
         _ => run_match::<f32>(&a, &src, &tgt)?,
     };
-    if let Some(v) = &a.viz {
-        use sam_runtime::viz::{draw_matches, Colour};
-        // With the mutual check, the figure shows the kept matches only.
-        let res = sam_runtime::pipeline::Matches { matches: res.matches.iter().filter(|x| x.mutual != Some(false)).copied().collect(), ..res.clone() };
-        let errors: Option<Vec<f32>> = match &a.homography {
-            Some(h) => {
-                let h = sam_runtime::eval::datasets::read_homography(h).map_err(|e| e.to_string())?;
-                Some(
-                    res.matches
-                        .iter()
-                        .map(|x| {
-                            sam_runtime::eval::geometry::apply(&h, [x.source[0] as f64, x.source[1] as f64])
-                                .map_or(f32::NAN, |g| sam_runtime::eval::geometry::dist(g, [x.target[0] as f64, x.target[1] as f64]) as f32)
-                        })
-                        .collect(),
-                )
-            }
-            None => None,
-        };
-        let colour = match &errors {
-            Some(e) => Colour::Error { errors: e, max: 10.0 },
-            None => Colour::Score,
-        };
-        let img = draw_matches(&src, &tgt, &res, colour, 600);
-        img.save(v).map_err(|e| format!("{}: {e}", v.display()))?;
-    }
     let json = || {
         let list: Vec<serde_json::Value> = res
             .matches
@@ -506,6 +511,32 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
             );
         }
         None => println!("{}", json()),
+    }
+    // The figure after the matches: a failure drawing it loses nothing written.
+    if let Some(v) = &a.viz {
+        use sam_runtime::viz::{draw_matches, Colour};
+        // With the mutual check, the figure shows the kept matches only.
+        let res = sam_runtime::pipeline::Matches { matches: res.matches.iter().filter(|x| x.mutual != Some(false)).copied().collect(), ..res.clone() };
+        let errors: Option<Vec<f32>> = match &truth {
+            Some(h) => {
+                Some(
+                    res.matches
+                        .iter()
+                        .map(|x| {
+                            sam_runtime::eval::geometry::apply(h, [x.source[0] as f64, x.source[1] as f64])
+                                .map_or(f32::NAN, |g| sam_runtime::eval::geometry::dist(g, [x.target[0] as f64, x.target[1] as f64]) as f32)
+                        })
+                        .collect(),
+                )
+            }
+            None => None,
+        };
+        let colour = match &errors {
+            Some(e) => Colour::Error { errors: e, max: 10.0 },
+            None => Colour::Score,
+        };
+        let img = draw_matches(&src, &tgt, &res, colour, 600);
+        img.save(v).map_err(|e| format!("{}: {e}", v.display()))?;
     }
     Ok(())
 }
@@ -549,6 +580,9 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
         EvalKind::Sparse(a) => ("sparse", a, |r, p, o, f| eval::sparse(r, p, o, f)),
         EvalKind::Pose(a) => ("pose", a, |r, p, o, f| eval::pose(r, p, o, f)),
     };
+    if let Some(j) = &a.json {
+        writable(j, false)?;
+    }
     let mut opts = EvalOptions { stride: a.stride, ..Default::default() };
     opts.ransac.seed = a.ransac_seed;
     // Drawn on a terminal only (indicatif hides it otherwise).
@@ -583,6 +617,7 @@ fn maps_cmd(a: MapsArgs) -> Result<(), String> {
     use candle_core::{Device, Tensor, D};
     use sam_runtime::pipeline::{load_image, prepare};
     use sam_runtime::viz::{draw_maps, Heat};
+    writable(&a.out, true)?;
     let (spec, weights) = model(&a.weights, &a.spec)?;
     let (x, y) = a.query.split_once(',').ok_or("--query is x,y")?;
     let q: [f32; 2] = [x.trim().parse().map_err(|_| "--query x")?, y.trim().parse().map_err(|_| "--query y")?];
@@ -641,6 +676,9 @@ fn bench_cmd(a: BenchArgs) -> Result<(), String> {
     if !sam_runtime::variants().contains(&a.variant.as_str()) {
         return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
     }
+    if let Some(j) = &a.json {
+        writable(j, false)?;
+    }
     let spec = load_spec(&a.spec)?;
     let (w, h) = a.size.split_once('x').ok_or("--size is WxH")?;
     let (w, h): (u32, u32) = (w.parse().map_err(|_| "--size width")?, h.parse().map_err(|_| "--size height")?);
@@ -686,6 +724,7 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench_cmd(a),
         Command::Maps(a) => maps_cmd(a),
         Command::Weights { command: WeightsCommand::Combine { matcher, refinement, out, spec } } => {
+            writable(&out, false)?;
             use sam_runtime::weights::Weights;
             let spec = load_spec(&spec)?;
             let mut w = Weights::load(&spec, &matcher).map_err(|e| e.to_string())?;
@@ -700,6 +739,7 @@ fn run(cli: Cli) -> Result<(), String> {
             Ok(())
         }
         Command::Weights { command: WeightsCommand::Average { inputs, out, spec } } => {
+            writable(&out, false)?;
             use sam_runtime::weights::Weights;
             let spec = load_spec(&spec)?;
             let all = inputs.iter().map(|p| Weights::load(&spec, p).map_err(|e| e.to_string())).collect::<Result<Vec<_>, _>>()?;
