@@ -277,6 +277,31 @@ fn reranked_candidates_match_the_reference() {
             let mut again = BatchMatches::default();
             eng.match_batch(&mut ws, &es, &mut et, &q, &mut again, Some(&mut maps)).unwrap();
             assert_eq!(again, out);
+            // Two batches' candidates refined in one call (as the matcher does): the same
+            // bits as each batch refined on its own.
+            let append = |dst: &mut BatchMatches, b: &BatchMatches| {
+                dst.cells.extend_from_slice(&b.cells);
+                dst.scores.extend_from_slice(&b.scores);
+                dst.coarse.extend_from_slice(&b.coarse);
+                dst.refined.extend_from_slice(&b.refined);
+                dst.candidates.extend_from_slice(&b.candidates);
+                dst.per_query = b.per_query;
+            };
+            let (mut each, mut gathered, mut b) = (BatchMatches::default(), BatchMatches::default(), BatchMatches::default());
+            for h in [&q[..50], &q[50..]] {
+                eng.match_batch(&mut ws, &es, &mut et, h, &mut b, None).unwrap();
+                append(&mut each, &b);
+                eng.match_batch_unrefined(&mut ws, &es, &mut et, h, &mut b, None).unwrap();
+                assert!(b.candidates.iter().all(|c| c.refined == c.coarse), "unrefined: at the cell centres");
+                append(&mut gathered, &b);
+            }
+            assert_ne!(gathered, each);
+            let mut short = gathered.clone();
+            eng.refine_batch(&mut ws, &es, &et, &q, &mut gathered).unwrap();
+            assert_eq!(gathered, each);
+            short.candidates.pop();
+            let e = eng.refine_batch(&mut ws, &es, &et, &q, &mut short).unwrap_err();
+            assert!(e.to_string().contains("candidates do not fit their queries: 90 queries, 5 candidates each"), "{e}");
         }
         assert!(moved > 0, "the re-ranking never chose another cell: not exercised");
     }

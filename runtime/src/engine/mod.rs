@@ -39,7 +39,12 @@ pub enum EngineError {
     BatchSize { max: usize, got: usize },
     #[error("an image has no refinement features: encode it (encode, or encode_backbone then encode_refinement or encode_refinement_from)")]
     NotRefined,
+    #[error("candidates do not fit their queries: {queries} queries, {per} candidates each (1 to 7), {cells} matches and {candidates} candidates given (each batch's as `match_batch_unrefined` left them)")]
+    Candidates { queries: usize, per: usize, cells: usize, candidates: usize },
 }
+
+/// The most refinement candidates a query has (the spec allows 1 to 7).
+const MAX_CANDIDATES: usize = 7;
 
 /// The kernels specialised to a spec's static sizes (generated, see `sam-codegen`), or
 /// the generic ones for a spec that was not compiled in. One attention kernel, at the
@@ -178,6 +183,8 @@ pub struct Workspace<E = f32> {
     fine_r: Vec<[f32; 2]>,
     fine_s: Vec<f32>,
     fine_o: Vec<usize>,
+    /// Candidates in their ranked order, swapped into the output.
+    ranked: Vec<Candidate>,
     /// Correspondence maps when re-ranking needs them and the caller asked for none.
     maps: Buf<f32>,
     attn: PerThread<AttnScratch>,
@@ -341,6 +348,7 @@ impl<E: Elem> Engine<E> {
             fine_r: vec![],
             fine_s: vec![],
             fine_o: vec![],
+            ranked: vec![],
             maps: Buf::default(),
             attn: PerThread::new(n, || AttnScratch::new(dh)),
             conv: PerThread::new(n, || Buf::zeroed(conv)),
@@ -616,6 +624,23 @@ impl<E: Elem> Engine<E> {
         out: &mut BatchMatches,
         maps: Option<&mut [f32]>,
     ) -> Result<(), EngineError> {
+        self.match_batch_unrefined(ws, source, target, queries, out, maps)?;
+        self.refine_batch(ws, source, target, queries, out)
+    }
+
+    /// [`match_batch`](Self::match_batch) up to the refinement: each query's candidate
+    /// cells (ranked by map logit) with their refined matches at their cell centres, for
+    /// [`refine_batch`](Self::refine_batch) to refine, this batch's alone or gathered with
+    /// others'.
+    pub fn match_batch_unrefined(
+        &self,
+        ws: &mut Workspace<E>,
+        source: &EncodedImage<E>,
+        target: &mut EncodedImage<E>,
+        queries: &[[usize; 2]],
+        out: &mut BatchMatches,
+        maps: Option<&mut [f32]>,
+    ) -> Result<(), EngineError> {
         let s = &self.spec;
         let lq = queries.len();
         if lq == 0 || lq > s.latent.queries {
@@ -731,70 +756,101 @@ impl<E: Elem> Engine<E> {
             out.scores.push(score);
             out.coarse.push(cell_centre(cell / tgw, cell % tgw));
         }
-        if self.model.refinement.is_some() {
-            // Refinement features may be finer than the network input: queries and
-            // candidate centres scaled to them (x · scale both ways, as `to_original`),
-            // the result scaled back (a ratio of 1 leaves every value exact).
-            let ratio = |e: &EncodedImage<E>| (e.refine_width as f32 / e.width as f32, e.refine_height as f32 / e.height as f32);
-            let ((sx, sy), (tx, ty)) = (ratio(source), ratio(target));
-            let (gh, gw) = target.grid();
-            ws.cand.clear();
-            match maps.as_deref() {
-                Some(mp) if kc > 1 => {
-                    for i in 0..lq {
-                        ops::top_cells(&mp[i * t..(i + 1) * t], gh, gw, kc, &mut ws.cand);
-                    }
-                }
-                _ => ws.cand.extend(out.cells.iter().copied()),
+        // The map's candidate cells, ranked by map logit until refined.
+        let (gh, gw) = target.grid();
+        ws.cand.clear();
+        match maps.as_deref() {
+            Some(mp) if kc > 1 => {
+                // Queries in parallel (a scan of the whole map each).
+                ws.cand.resize(lq * kc, 0);
+                let cp = SyncPtr::new(&mut ws.cand);
+                th.run(lq, &|i, _| {
+                    // SAFETY: task i writes query i's slots only.
+                    let n = ops::top_cells_into(&mp[i * t..(i + 1) * t], gh, gw, kc, unsafe { cp.slice(i * kc, kc) });
+                    debug_assert_eq!(n, kc, "the spec's grid rule ensures k candidates");
+                });
             }
-            let per = ws.cand.len() / lq;
-            ws.fine_q.clear();
-            ws.fine_c.clear();
-            for (j, &cell) in ws.cand.iter().enumerate() {
-                let [x, y] = queries[j / per];
-                ws.fine_q.push([((x as f32 * sx).round() as usize).min(source.refine_width - 1), ((y as f32 * sy).round() as usize).min(source.refine_height - 1)]);
-                let [cx, cy] = cell_centre(cell / gw, cell % gw);
-                ws.fine_c.push([cx * tx, cy * ty]);
-            }
-            let nc = ws.cand.len();
-            ws.fine_r.resize(nc, [0.0; 2]);
-            ws.fine_s.resize(nc, 0.0);
-            ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
-                s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
-            out.refined.resize(lq, [0.0; 2]);
-            out.per_query = per;
-            let rs = s.refinement.scale as f32;
-            let mp = maps.as_deref().unwrap_or(&[]);
-            for i in 0..lq {
-                // Candidates by map logit + refinement logit, highest first (a stable
-                // insertion sort: the first on ties; at most 7 of them).
-                let logit = |j: usize| if per > 1 { mp[i * t + ws.cand[j]] + rs * ws.fine_s[j] } else { 0.0 };
-                let mut order = [0usize; 8];
-                for (n, j) in (i * per..(i + 1) * per).enumerate() {
-                    let mut p = n;
-                    while p > 0 && logit(order[p - 1]) < logit(j) {
-                        order[p] = order[p - 1];
-                        p -= 1;
-                    }
-                    order[p] = j;
-                }
-                for &j in &order[..per] {
-                    let cell = ws.cand[j];
-                    let r = ws.fine_r[j];
-                    let score = if per > 1 { mp[i * t + cell] } else { out.scores[i] };
-                    out.candidates.push(Candidate { cell, score, coarse: cell_centre(cell / tgw, cell % tgw), refined: [r[0] / tx, r[1] / ty] });
-                }
-                let best = out.candidates[i * per];
-                (out.cells[i], out.scores[i], out.coarse[i], out.refined[i]) = (best.cell, best.score, best.coarse, best.refined);
-            }
-        } else {
-            out.refined.extend_from_slice(&out.coarse);
-            out.per_query = 1;
-            for i in 0..lq {
-                out.candidates.push(Candidate { cell: out.cells[i], score: out.scores[i], coarse: out.coarse[i], refined: out.refined[i] });
+            _ => ws.cand.extend(out.cells.iter().copied()),
+        }
+        let per = ws.cand.len() / lq;
+        let mp = maps.as_deref().unwrap_or(&[]);
+        for (j, &cell) in ws.cand.iter().enumerate() {
+            let score = if per > 1 { mp[(j / per) * t + cell] } else { out.scores[j / per] };
+            let c = cell_centre(cell / gw, cell % gw);
+            out.candidates.push(Candidate { cell, score, coarse: c, refined: c });
+        }
+        out.refined.extend_from_slice(&out.coarse);
+        out.per_query = per;
+        ws.maps = own;
+        Ok(())
+    }
+
+    /// Refines `out`'s candidates as [`match_batch_unrefined`](Self::match_batch_unrefined)
+    /// left them, `queries` being their queries (network pixels of the source), and ranks
+    /// each query's by map logit + refinement logit, best first; each query's match is
+    /// then its best. Any number of queries: the candidates of several batches gathered
+    /// into one `out` are refined in one sweep over the target's features, which, sorted,
+    /// then come from memory about once instead of once a batch (the window correlation is
+    /// bound by memory). A window's result does not depend on the others: the same bits as
+    /// batch by batch. Without refinement in the spec, nothing to do.
+    pub fn refine_batch(&self, ws: &mut Workspace<E>, source: &EncodedImage<E>, target: &EncodedImage<E>, queries: &[[usize; 2]], out: &mut BatchMatches) -> Result<(), EngineError> {
+        if self.model.refinement.is_none() {
+            return Ok(());
+        }
+        let (lq, per) = (queries.len(), out.per_query);
+        if per == 0 || per > MAX_CANDIDATES || [out.cells.len(), out.scores.len(), out.coarse.len(), out.refined.len()].iter().any(|&n| n != lq) || out.candidates.len() != lq * per {
+            return Err(EngineError::Candidates { queries: lq, per, cells: out.cells.len(), candidates: out.candidates.len() });
+        }
+        if source.refine_width == 0 || target.refine_width == 0 {
+            return Err(EngineError::NotRefined);
+        }
+        for &[x, y] in queries {
+            if x >= source.width || y >= source.height {
+                return Err(EngineError::QueryOutside { x, y, width: source.width, height: source.height });
             }
         }
-        ws.maps = own;
+        let s = &self.spec;
+        let (k, th) = (&self.kern, &self.th);
+        // Refinement features may be finer than the network input: queries and candidate
+        // centres scaled to them (x · scale both ways, as `to_original`), the result
+        // scaled back (a ratio of 1 leaves every value exact).
+        let ratio = |e: &EncodedImage<E>| (e.refine_width as f32 / e.width as f32, e.refine_height as f32 / e.height as f32);
+        let ((sx, sy), (tx, ty)) = (ratio(source), ratio(target));
+        ws.fine_q.clear();
+        ws.fine_c.clear();
+        for (j, c) in out.candidates.iter().enumerate() {
+            let [x, y] = queries[j / per];
+            ws.fine_q.push([((x as f32 * sx).round() as usize).min(source.refine_width - 1), ((y as f32 * sy).round() as usize).min(source.refine_height - 1)]);
+            ws.fine_c.push([c.coarse[0] * tx, c.coarse[1] * ty]);
+        }
+        let nc = out.candidates.len();
+        ws.fine_r.resize(nc, [0.0; 2]);
+        ws.fine_s.resize(nc, 0.0);
+        ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
+            s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
+        let rs = s.refinement.scale as f32;
+        ws.ranked.clear();
+        for i in 0..lq {
+            // Candidates by map logit + refinement logit, highest first (a stable
+            // insertion sort: the first on ties).
+            let logit = |j: usize| if per > 1 { out.candidates[j].score + rs * ws.fine_s[j] } else { 0.0 };
+            let mut order = [0usize; MAX_CANDIDATES];
+            for (n, j) in (i * per..(i + 1) * per).enumerate() {
+                let mut p = n;
+                while p > 0 && logit(order[p - 1]) < logit(j) {
+                    order[p] = order[p - 1];
+                    p -= 1;
+                }
+                order[p] = j;
+            }
+            for &j in &order[..per] {
+                let r = ws.fine_r[j];
+                ws.ranked.push(Candidate { refined: [r[0] / tx, r[1] / ty], ..out.candidates[j] });
+            }
+            let best = ws.ranked[i * per];
+            (out.cells[i], out.scores[i], out.coarse[i], out.refined[i]) = (best.cell, best.score, best.coarse, best.refined);
+        }
+        std::mem::swap(&mut out.candidates, &mut ws.ranked);
         Ok(())
     }
 

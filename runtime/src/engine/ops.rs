@@ -613,6 +613,16 @@ pub fn window_centre(coarse: [f32; 2], w: usize, h: usize) -> [usize; 2] {
 /// (fewer when the grid runs out). One pass keeps the best `9(k-1)+1` cells, which hold
 /// every greedy pick: each pick takes or suppresses at most nine cells.
 pub fn top_cells(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut Vec<usize>) {
+    let start = out.len();
+    out.resize(start + k, 0);
+    let n = top_cells_into(map, gh, gw, k, &mut out[start..]);
+    out.truncate(start + n);
+}
+
+/// [`top_cells`] into `out[..k]`, returning how many it found (k on a grid of at least
+/// 9(k - 1) + 1 cells, which the spec ensures): no allocation, so that queries run in
+/// parallel.
+pub fn top_cells_into(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut [usize]) -> usize {
     const KEEP: usize = 64;
     let keep = (9 * k.saturating_sub(1) + 1).min(KEEP);
     // Best first; on equal scores the lower index first (it was seen first).
@@ -630,16 +640,18 @@ pub fn top_cells(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut Vec<usiz
         best[i] = (v, cell);
         n = (n + 1).min(keep);
     }
-    let start = out.len();
+    let mut found = 0;
     for &(_, cell) in &best[..n] {
-        if out.len() - start == k {
+        if found == k.min(out.len()) {
             break;
         }
         let (r, c) = (cell / gw, cell % gw);
-        if !out[start..].iter().any(|&o| (o / gw).abs_diff(r) <= 1 && (o % gw).abs_diff(c) <= 1) {
-            out.push(cell);
+        if !out[..found].iter().any(|&o| (o / gw).abs_diff(r) <= 1 && (o % gw).abs_diff(c) <= 1) {
+            out[found] = cell;
+            found += 1;
         }
     }
+    found
 }
 
 /// Refinement: per query, the source FPN descriptor at the query pixel against the target
