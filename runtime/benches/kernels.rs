@@ -1,7 +1,7 @@
 //! Criterion benches: every engine kernel at the real shapes of both shipped specs (the
 //! table names the layer each shape comes from), next to the candle op the reference graph
-//! runs; and `match_grid` end to end for both specs and both variants (f16 with
-//! `--features f16`). Save a baseline and compare against it:
+//! runs; `match_grid` end to end for both specs and both variants (f16 with
+//! `--features f16`); and the `sam match` pipeline with the shipped model (`matcher/`). Save a baseline and compare against it:
 //!
 //! ```text
 //! cargo bench -p sam-runtime --bench kernels -- --save-baseline main
@@ -228,5 +228,25 @@ fn match_grid(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, peak, linear, attention, correlation, refine, conv, match_grid);
+/// What `sam match` runs: the shipped default model on graf at its own 800x640, the
+/// stride-8 grid, plain, with the mutual check (`--mnn --no-prewarp`) and with its prewarp
+/// (`--mnn`). Needs the default features (the compiled-in model, `geometry`).
+#[cfg(all(feature = "spec-sam-tiny", feature = "geometry"))]
+fn matcher(c: &mut Criterion) {
+    use sam_runtime::pipeline::{load_image, MatchOptions, Matcher};
+    let mut g = c.benchmark_group("matcher");
+    g.sample_size(10);
+    let data = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/homography/graf");
+    let (s, t) = (load_image(data.join("1.png")).unwrap(), load_image(data.join("2.png")).unwrap());
+    for (name, mutual, prewarp) in [("sam match", false, false), ("sam match --mnn --no-prewarp", true, false), ("sam match --mnn", true, true)] {
+        let mut m = Matcher::<f32>::embedded(MatchOptions { mutual, prewarp, ..Default::default() }).unwrap();
+        g.bench_function(format!("{name}, graf 800x640 stride 8"), |b| b.iter(|| m.match_grid(&s, &t, 8).unwrap()));
+    }
+    g.finish();
+}
+
+#[cfg(not(all(feature = "spec-sam-tiny", feature = "geometry")))]
+fn matcher(_: &mut Criterion) {}
+
+criterion_group!(benches, peak, linear, attention, correlation, refine, conv, match_grid, matcher);
 criterion_main!(benches);
