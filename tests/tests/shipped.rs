@@ -197,3 +197,20 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
     eprintln!("of {} queries within 5 px of the truth: {ro} without the prewarp, {rn} with", off.matches.len());
     assert!(rn > 2 * ro && rn * 3 > off.matches.len(), "{rn} right with the prewarp against {ro} without");
 }
+
+/// Issue 4 asks that the mutual check keep every match of a pair matched with itself;
+/// the shipped model keeps 1127 of graf's 1280 (its forward match is more than 5 px off
+/// for 107 queries, `models/README.md` session 22), so this pins what it does: nearly all
+/// kept, the prewarp's identity homography adding nothing, and the kept ones right.
+#[test]
+fn mutual_check_on_a_pair_matched_with_itself() {
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let src = load_image(common::data_dir().join("homography/graf/1.png")).unwrap();
+    let mut m = Matcher::<f32>::embedded(MatchOptions { mutual: true, ..Default::default() }).unwrap();
+    let res = m.match_grid(&src, &src, 8).unwrap();
+    let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
+    let right = kept.iter().filter(|x| (x.source[0] - x.target[0]).hypot(x.source[1] - x.target[1]) <= 5.0).count();
+    eprintln!("{} of {} kept, {right} of them within 5 px of their query", kept.len(), res.matches.len());
+    assert!(kept.len() * 100 >= res.matches.len() * 85, "{} of {} kept", kept.len(), res.matches.len());
+    assert!(right * 100 >= kept.len() * 98, "{right} of {} kept within 5 px", kept.len());
+}
