@@ -214,3 +214,19 @@ fn mutual_check_on_a_pair_matched_with_itself() {
     assert!(kept.len() * 100 >= res.matches.len() * 85, "{} of {} kept", kept.len(), res.matches.len());
     assert!(right * 100 >= kept.len() * 98, "{right} of {} kept within 5 px", kept.len());
 }
+
+/// The matcher keeps a pair's encodings between its passes (the prewarp re-encodes only
+/// the image it warps): a matcher that matched another pair before gives the same matches
+/// as a fresh one.
+#[test]
+fn a_matcher_reused_on_another_pair_matches_as_a_fresh_one() {
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
+    let opts = || MatchOptions { mutual: true, ..Default::default() };
+    let mut used = Matcher::<f32>::embedded(opts()).unwrap();
+    used.match_grid(&img("homography/graf/1.png"), &img("homography/graf/2.png"), 16).unwrap();
+    let (s, t) = (img("homography/boat/1.png"), img("homography/boat/2.png"));
+    let again = used.match_grid(&s, &t, 16).unwrap();
+    assert_eq!(again, Matcher::<f32>::embedded(opts()).unwrap().match_grid(&s, &t, 16).unwrap());
+    assert!(again.matches.iter().filter(|m| m.mutual == Some(true)).count() * 2 > again.matches.len());
+}

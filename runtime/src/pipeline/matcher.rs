@@ -121,16 +121,27 @@ pub struct Matcher<E: Elem = f32> {
     engine: Engine<E>,
     opts: MatchOptions,
     ws: Workspace<E>,
-    src: EncodedImage<E>,
-    tgt: EncodedImage<E>,
+    /// The pair's source, its target, and a warped image (see [`Pass`]).
+    enc: [EncodedImage<E>; 3],
+    /// The slots this pass matches from and to.
+    slots: [usize; 2],
     out: BatchMatches,
+}
+
+/// Which images of a pass are the pair's own, already encoded by its first pass: the
+/// prewarp's passes warp one image and keep the other, which is then not encoded again.
+#[derive(Clone, Copy, PartialEq)]
+enum Pass {
+    First,
+    WarpedTarget,
+    WarpedSource,
 }
 
 impl<E: Elem> Matcher<E> {
     pub fn new(spec: &Spec, weights: &Weights, opts: MatchOptions) -> Result<Matcher<E>, MatchError> {
         let engine = Engine::new(spec, weights, &opts.engine)?;
         let ws = engine.workspace();
-        Ok(Matcher { engine, opts, ws, src: EncodedImage::default(), tgt: EncodedImage::default(), out: BatchMatches::default() })
+        Ok(Matcher { engine, opts, ws, enc: Default::default(), slots: [0, 1], out: BatchMatches::default() })
     }
 
     /// From safetensors bytes (a file's contents or `include_bytes!`).
@@ -180,7 +191,7 @@ impl<E: Elem> Matcher<E> {
 
     /// Each query's correspondent in the target.
     pub fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
-        let first = self.match_once(source, target, queries)?;
+        let first = self.match_once(source, target, queries, Pass::First)?;
         #[cfg(feature = "geometry")]
         if self.opts.prewarp && self.opts.mutual {
             return self.prewarp_search(source, target, queries, first);
@@ -261,7 +272,7 @@ impl<E: Elem> Matcher<E> {
         let mut out = first.clone();
         if !in_target {
             let warped = warp(target, h, source.width(), source.height());
-            let second = self.match_once(source, &warped, queries)?;
+            let second = self.match_once(source, &warped, queries, Pass::WarpedTarget)?;
             for (m, o) in second.matches.iter().zip(out.matches.iter_mut()) {
                 if let (Some(t), Some(c)) = (apply(h, f64x2(m.target)), apply(h, f64x2(m.coarse))) {
                     *o = Match { target: to_f32(t), coarse: to_f32(c), ..*m };
@@ -280,7 +291,7 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let warped = warp(source, h_inv, tw, th);
-        let second = self.match_once(&warped, target, &moved)?;
+        let second = self.match_once(&warped, target, &moved, Pass::WarpedSource)?;
         // A moved query runs at its nearest network pixel: its match moves by the rest
         // (the warped source is in the target's frame, the local scale about one).
         let size = self.spec().input_size(tw as usize, th as usize).map_err(|e| ImageError::Size { path: "target".into(), source: e })?;
@@ -295,7 +306,7 @@ impl<E: Elem> Matcher<E> {
     }
 
     /// One pass: each query's correspondent in the target.
-    fn match_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
+    fn match_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], pass: Pass) -> Result<Matches, MatchError> {
         let spec = self.engine.spec().clone();
         let ps = prepare(&spec, source, "source")?;
         let pt = prepare(&spec, target, "target")?;
@@ -306,9 +317,17 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let (rs, rt) = (prepare_refinement(&spec, source, "source")?, prepare_refinement(&spec, target, "target")?);
-        for (p, r, enc) in [(&ps, &rs, &mut self.src), (&pt, &rt, &mut self.tgt)] {
-            self.engine.encode_backbone(p, &mut self.ws, enc)?;
-            self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
+        // A warped image goes to the third slot; the pair's own stay encoded in theirs.
+        self.slots = match pass {
+            Pass::First | Pass::WarpedTarget => [0, if pass == Pass::First { 1 } else { 2 }],
+            Pass::WarpedSource => [2, 1],
+        };
+        for (i, (p, r)) in [(&ps, &rs), (&pt, &rt)].into_iter().enumerate() {
+            if pass == Pass::First || self.slots[i] == 2 {
+                let enc = &mut self.enc[self.slots[i]];
+                self.engine.encode_backbone(p, &mut self.ws, enc)?;
+                self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
+            }
         }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
         let (per, fwd) = self.run(&net, false)?;
@@ -366,7 +385,8 @@ impl<E: Elem> Matcher<E> {
         for chunk in order.chunks(l) {
             batch.clear();
             batch.extend(chunk.iter().map(|&i| queries[i]));
-            let (s, t) = if reverse { (&self.tgt, &mut self.src) } else { (&self.src, &mut self.tgt) };
+            let [a, b] = self.enc.get_disjoint_mut(self.slots).expect("two slots");
+            let (s, t) = if reverse { (&*b, a) } else { (&*a, b) };
             if batch.len() < self.opts.fill_below.min(l) {
                 let mut r = SplitMix::new(self.opts.shuffle_seed ^ 0xC0_47E7);
                 while batch.len() < l {
@@ -387,7 +407,8 @@ impl<E: Elem> Matcher<E> {
             return Ok((1, Vec::new()));
         }
         let per = all.per_query;
-        let (s, t) = if reverse { (&self.tgt, &self.src) } else { (&self.src, &self.tgt) };
+        let [a, b] = self.slots.map(|i| &self.enc[i]);
+        let (s, t) = if reverse { (b, a) } else { (a, b) };
         self.engine.refine_batch(&mut self.ws, s, t, &gathered, &mut all)?;
         let mut res = vec![Candidate::default(); queries.len() * per];
         for (k, &i) in order.iter().enumerate() {
