@@ -6,7 +6,10 @@
 //! the refinement CNN's FPN sums every stage's lateral into `[H·W × F]`. A target also
 //! gets its target-only projections (input-CA keys and values, output-CA queries), once.
 //! Each batch of queries then runs the latent stack, the output cross-attention, the fused
-//! correlation + argmax, and the window refinement.
+//! correlation + argmax, and the window refinement (`match_batch`); or the refinement is
+//! left for `refine_batch` to run over many batches' candidates at once
+//! (`match_batch_unrefined`), as the matcher does: the refinement reads the target's
+//! full-resolution features, and one sorted sweep reads them about once.
 
 pub mod ops;
 pub mod pack;
