@@ -279,21 +279,13 @@ fn reranked_candidates_match_the_reference() {
             assert_eq!(again, out);
             // Two batches' candidates refined in one call (as the matcher does): the same
             // bits as each batch refined on its own.
-            let append = |dst: &mut BatchMatches, b: &BatchMatches| {
-                dst.cells.extend_from_slice(&b.cells);
-                dst.scores.extend_from_slice(&b.scores);
-                dst.coarse.extend_from_slice(&b.coarse);
-                dst.refined.extend_from_slice(&b.refined);
-                dst.candidates.extend_from_slice(&b.candidates);
-                dst.per_query = b.per_query;
-            };
             let (mut each, mut gathered, mut b) = (BatchMatches::default(), BatchMatches::default(), BatchMatches::default());
             for h in [&q[..50], &q[50..]] {
                 eng.match_batch(&mut ws, &es, &mut et, h, &mut b, None).unwrap();
-                append(&mut each, &b);
+                each.extend_from(&b, h.len());
                 eng.match_batch_unrefined(&mut ws, &es, &mut et, h, &mut b, None).unwrap();
                 assert!(b.candidates.iter().all(|c| c.refined == c.coarse), "unrefined: at the cell centres");
-                append(&mut gathered, &b);
+                gathered.extend_from(&b, h.len());
             }
             assert_ne!(gathered, each);
             let mut short = gathered.clone();

@@ -517,20 +517,15 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
         use sam_runtime::viz::{draw_matches, Colour};
         // With the mutual check, the figure shows the kept matches only.
         let res = sam_runtime::pipeline::Matches { matches: res.matches.iter().filter(|x| x.mutual != Some(false)).copied().collect(), ..res.clone() };
-        let errors: Option<Vec<f32>> = match &truth {
-            Some(h) => {
-                Some(
-                    res.matches
-                        .iter()
-                        .map(|x| {
-                            sam_runtime::eval::geometry::apply(h, [x.source[0] as f64, x.source[1] as f64])
-                                .map_or(f32::NAN, |g| sam_runtime::eval::geometry::dist(g, [x.target[0] as f64, x.target[1] as f64]) as f32)
-                        })
-                        .collect(),
-                )
-            }
-            None => None,
-        };
+        let errors: Option<Vec<f32>> = truth.as_ref().map(|h| {
+            res.matches
+                .iter()
+                .map(|x| {
+                    sam_runtime::eval::geometry::apply(h, [x.source[0] as f64, x.source[1] as f64])
+                        .map_or(f32::NAN, |g| sam_runtime::eval::geometry::dist(g, [x.target[0] as f64, x.target[1] as f64]) as f32)
+                })
+                .collect()
+        });
         let colour = match &errors {
             Some(e) => Colour::Error { errors: e, max: 10.0 },
             None => Colour::Score,

@@ -236,6 +236,17 @@ pub struct Candidate {
 }
 
 impl BatchMatches {
+    /// Appends `b`'s first `n` queries, their matches and candidates: several batches'
+    /// gathered for one [`Engine::refine_batch`].
+    pub fn extend_from(&mut self, b: &BatchMatches, n: usize) {
+        self.cells.extend_from_slice(&b.cells[..n]);
+        self.scores.extend_from_slice(&b.scores[..n]);
+        self.coarse.extend_from_slice(&b.coarse[..n]);
+        self.refined.extend_from_slice(&b.refined[..n]);
+        self.candidates.extend_from_slice(&b.candidates[..n * b.per_query]);
+        self.per_query = b.per_query;
+    }
+
     fn clear(&mut self) {
         self.cells.clear();
         self.scores.clear();

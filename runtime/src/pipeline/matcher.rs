@@ -316,14 +316,15 @@ impl<E: Elem> Matcher<E> {
                 return Err(MatchError::QueryOutside { index, x, y, width: sw, height: sh });
             }
         }
-        let (rs, rt) = (prepare_refinement(&spec, source, "source")?, prepare_refinement(&spec, target, "target")?);
         // A warped image goes to the third slot; the pair's own stay encoded in theirs.
         self.slots = match pass {
-            Pass::First | Pass::WarpedTarget => [0, if pass == Pass::First { 1 } else { 2 }],
+            Pass::First => [0, 1],
+            Pass::WarpedTarget => [0, 2],
             Pass::WarpedSource => [2, 1],
         };
-        for (i, (p, r)) in [(&ps, &rs), (&pt, &rt)].into_iter().enumerate() {
+        for (i, (img, p, name)) in [(source, &ps, "source"), (target, &pt, "target")].into_iter().enumerate() {
             if pass == Pass::First || self.slots[i] == 2 {
+                let r = prepare_refinement(&spec, img, name)?;
                 let enc = &mut self.enc[self.slots[i]];
                 self.engine.encode_backbone(p, &mut self.ws, enc)?;
                 self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
@@ -394,14 +395,8 @@ impl<E: Elem> Matcher<E> {
                 }
             }
             self.engine.match_batch_unrefined(&mut self.ws, s, t, &batch, &mut self.out, None)?;
-            let (n, per) = (chunk.len(), self.out.per_query);
-            all.per_query = per;
-            all.cells.extend_from_slice(&self.out.cells[..n]);
-            all.scores.extend_from_slice(&self.out.scores[..n]);
-            all.coarse.extend_from_slice(&self.out.coarse[..n]);
-            all.refined.extend_from_slice(&self.out.refined[..n]);
-            all.candidates.extend_from_slice(&self.out.candidates[..n * per]);
-            gathered.extend_from_slice(&batch[..n]);
+            all.extend_from(&self.out, chunk.len());
+            gathered.extend_from_slice(&batch[..chunk.len()]);
         }
         if gathered.is_empty() {
             return Ok((1, Vec::new()));
