@@ -128,7 +128,7 @@ fn grouped_gemm_edge_shapes_on_every_isa() {
 fn window_dots_edge_shapes_on_every_isa() {
     let oracle = Isa::Scalar.kernels().unwrap();
     for &f in &[1usize, 3, 7, 8, 9, 16, 31, 32, 33, 64] {
-        for &n in &[1usize, 2, 7, 8, 9, 15, 16, 17, 27, 64] {
+        for &n in &[1usize, 2, 7, 8, 9, 15, 16, 17, 27, 31, 32, 33, 43, 64] {
             let d = random(f, (f * 100 + n) as u64);
             let px = random(n * f, (f * 100 + n) as u64 + 7);
             let mut want = vec![0f32; n];

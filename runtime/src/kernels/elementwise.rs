@@ -313,6 +313,28 @@ pub(crate) fn window_dots_f32__scalar(d: &[f32], px: &[f32], out: &mut [f32]) {
     }
 }
 
+/// The in-lane part of an 8×8 transpose of eight registers (within each 128-bit lane:
+/// unpack pairs, then shuffle quads), written once for the 256- and 512-bit forms; the
+/// cross-lane step is each ISA's own.
+#[cfg(target_arch = "x86_64")]
+macro_rules! in_lane_transpose {
+    ($lo:ident, $hi:ident, $shuffle:ident, $s:expr) => {{
+        let s = $s;
+        let (t0, t1, t2, t3) = ($lo(s[0], s[1]), $hi(s[0], s[1]), $lo(s[2], s[3]), $hi(s[2], s[3]));
+        let (t4, t5, t6, t7) = ($lo(s[4], s[5]), $hi(s[4], s[5]), $lo(s[6], s[7]), $hi(s[6], s[7]));
+        [
+            $shuffle::<0x44>(t0, t2),
+            $shuffle::<0xEE>(t0, t2),
+            $shuffle::<0x44>(t1, t3),
+            $shuffle::<0xEE>(t1, t3),
+            $shuffle::<0x44>(t4, t6),
+            $shuffle::<0xEE>(t4, t6),
+            $shuffle::<0x44>(t5, t7),
+            $shuffle::<0xEE>(t5, t7),
+        ]
+    }};
+}
+
 /// Eight pixels at a time: their lane sums transposed so that one vector add per lane
 /// adds every pixel's lanes in the oracle's order (the same bits, no horizontal sums).
 #[cfg(target_arch = "x86_64")]
@@ -333,22 +355,7 @@ unsafe fn window_dots_avx2(d: &[f32], px: &[f32], out: &mut [f32]) {
             }
         }
         // 8×8 transpose: r[l] holds lane l of the eight pixels' sums.
-        let t0 = _mm256_unpacklo_ps(s[0], s[1]);
-        let t1 = _mm256_unpackhi_ps(s[0], s[1]);
-        let t2 = _mm256_unpacklo_ps(s[2], s[3]);
-        let t3 = _mm256_unpackhi_ps(s[2], s[3]);
-        let t4 = _mm256_unpacklo_ps(s[4], s[5]);
-        let t5 = _mm256_unpackhi_ps(s[4], s[5]);
-        let t6 = _mm256_unpacklo_ps(s[6], s[7]);
-        let t7 = _mm256_unpackhi_ps(s[6], s[7]);
-        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        let [u0, u1, u2, u3, u4, u5, u6, u7] = in_lane_transpose!(_mm256_unpacklo_ps, _mm256_unpackhi_ps, _mm256_shuffle_ps, s);
         let r = [
             _mm256_permute2f128_ps::<0x20>(u0, u4),
             _mm256_permute2f128_ps::<0x20>(u1, u5),
@@ -377,7 +384,68 @@ unsafe fn window_dots_avx2(d: &[f32], px: &[f32], out: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn window_dots_f32__avx2(d: &[f32], px: &[f32], out: &mut [f32]) {
-    // SAFETY: only reachable through `Isa::kernels`, which checks the CPU (AVX-512
-    // machines run it too: the window rows are a few blocks of eight pixels).
+    // SAFETY: only reachable through `Isa::kernels`, which checks the CPU.
     unsafe { window_dots_avx2(d, px, out) }
+}
+
+/// Sixteen pixels at a time, two to a register: pixel `p + j` in the low half and `p + 8 +
+/// j` in the high half each keep the oracle's eight lane sums, the AVX2 path's transpose
+/// runs on both halves at once, and a last block of fewer than sixteen goes to the AVX2
+/// path (the same bits: every pixel is summed alone).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2")]
+unsafe fn window_dots_avx512(d: &[f32], px: &[f32], out: &mut [f32]) {
+    use core::arch::x86_64::*;
+    let (f, n) = (d.len(), out.len());
+    assert!(px.len() >= n * f);
+    let f8 = f / 8 * 8;
+    let (dp, pp) = (d.as_ptr(), px.as_ptr());
+    // Two 256-bit halves in one register.
+    let pair = |lo: *const f32, hi: *const f32| {
+        _mm512_castpd_ps(_mm512_insertf64x4::<1>(_mm512_castps_pd(_mm512_castps256_ps512(_mm256_loadu_ps(lo))), _mm256_castps_pd(_mm256_loadu_ps(hi))))
+    };
+    // The AVX2 path's cross-lane step, per half: 128-bit lanes (a.0, b.0) and (a.1, b.1).
+    let (lo_idx, hi_idx) = (
+        _mm512_setr_epi32(0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27),
+        _mm512_setr_epi32(4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31),
+    );
+    let mut p = 0;
+    while p + 16 <= n {
+        let mut s = [_mm512_setzero_ps(); 8];
+        for c in (0..f8).step_by(8) {
+            let dv = pair(dp.add(c), dp.add(c));
+            for (j, sj) in s.iter_mut().enumerate() {
+                *sj = _mm512_add_ps(*sj, _mm512_mul_ps(dv, pair(pp.add((p + j) * f + c), pp.add((p + 8 + j) * f + c))));
+            }
+        }
+        let [u0, u1, u2, u3, u4, u5, u6, u7] = in_lane_transpose!(_mm512_unpacklo_ps, _mm512_unpackhi_ps, _mm512_shuffle_ps, s);
+        let r = [
+            _mm512_permutex2var_ps(u0, lo_idx, u4),
+            _mm512_permutex2var_ps(u1, lo_idx, u5),
+            _mm512_permutex2var_ps(u2, lo_idx, u6),
+            _mm512_permutex2var_ps(u3, lo_idx, u7),
+            _mm512_permutex2var_ps(u0, hi_idx, u4),
+            _mm512_permutex2var_ps(u1, hi_idx, u5),
+            _mm512_permutex2var_ps(u2, hi_idx, u6),
+            _mm512_permutex2var_ps(u3, hi_idx, u7),
+        ];
+        let mut t = _mm512_setzero_ps();
+        for v in r {
+            t = _mm512_add_ps(t, v);
+        }
+        for c in f8..f {
+            let x: [f32; 16] = core::array::from_fn(|j| *pp.add((p + j) * f + c));
+            t = _mm512_add_ps(t, _mm512_mul_ps(_mm512_set1_ps(*dp.add(c)), _mm512_loadu_ps(x.as_ptr())));
+        }
+        _mm512_storeu_ps(out.as_mut_ptr().add(p), t);
+        p += 16;
+    }
+    window_dots_avx2(d, &px[p * f..], &mut out[p..]);
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn window_dots_f32__avx512(d: &[f32], px: &[f32], out: &mut [f32]) {
+    // SAFETY: only reachable through `Isa::kernels`, which checks the CPU (AVX-512 F, and
+    // the AVX2 the tail runs).
+    unsafe { window_dots_avx512(d, px, out) }
 }

@@ -103,7 +103,7 @@ impl Isa {
                 row_max: e::row_max_f32__avx512,
                 gelu: e::gelu_f32__avx512,
                 layer_norm: e::layer_norm_f32__avx512,
-                window_dots: e::window_dots_f32__avx2,
+                window_dots: e::window_dots_f32__avx512,
                 wino_input: winograd::wino_input__avx512::<f32>,
                 wino_output: winograd::wino_output__avx512::<f32>,
                 wino_input_h: winograd::wino_input__avx512::<f16>,
