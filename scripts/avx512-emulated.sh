@@ -6,9 +6,12 @@
 # Correctness only: the emulator's timings mean nothing.
 #
 # Usage (as root, for apt-get): scripts/avx512-emulated.sh [TEST...]   (default: kernels)
-#   e.g. scripts/avx512-emulated.sh kernels engine
-# Needs deb.debian.org. About a minute to boot, then about 40 s for `kernels`; `engine`
-# takes far longer (whole sam-tiny graphs on every ISA).
+#   e.g. scripts/avx512-emulated.sh kernels ops_vs_candle
+#   AVX512_EMU_ARGS="generated engine_structured" scripts/avx512-emulated.sh engine
+#   (AVX512_EMU_ARGS: test-name filters, or any libtest arguments, for every binary)
+# Needs deb.debian.org. About a minute to boot, then about 40 s for `kernels` and 3.5 min
+# for `ops_vs_candle`. Bochs computes every float in software, so tests that run whole
+# graphs (most of `engine`, `f16`) take hours: filter them.
 #
 # Found the hard way:
 # - Linux 6.1 (bookworm) checks CPUID's XSAVE size against its own sum of the
@@ -17,6 +20,9 @@
 # - One run with the guest's default compacted XSAVES saw the scalar Winograd transform
 #   differ from itself, which no native run (valgrind included) and no later run
 #   reproduced; the guest saves vector state with plain XSAVE (`noxsaves`) as a precaution.
+# - Bochs's F16C rounds exact ties away from zero, so f16's
+#   `converters_are_bit_exact_with_the_software_conversion` (whose reference, the half
+#   crate, converts with that instruction) fails here and passes on hardware.
 # - Bochs ignores SIGTERM, and several left running share this folder's files: the script
 #   stops its own with SIGKILL.
 set -euo pipefail
@@ -65,7 +71,7 @@ cp "$root"/models/sam-tiny.safetensors* "$rd$root/models/" 2>/dev/null || true
     while read -r b; do
         n="$(basename "$b")"
         cp "$b" "$rd/bin/$n"
-        echo "echo RUN $n; RUST_TEST_THREADS=1 /bin/$n; echo EXIT $n \$?"
+        echo "echo RUN $n ${AVX512_EMU_ARGS:-}; RUST_TEST_THREADS=1 /bin/$n ${AVX512_EMU_ARGS:-}; echo EXIT $n \$?"
     done < "$work/bins"
     echo 'echo ALLDONE; /bin/busybox sleep 3; /bin/busybox poweroff -f'  # the sleep lets the console drain
 } > "$rd/init"
