@@ -20,9 +20,9 @@
 # - One run with the guest's default compacted XSAVES saw the scalar Winograd transform
 #   differ from itself, which no native run (valgrind included) and no later run
 #   reproduced; the guest saves vector state with plain XSAVE (`noxsaves`) as a precaution.
-# - Bochs's F16C rounds exact ties away from zero, so f16's
-#   `converters_are_bit_exact_with_the_software_conversion` (whose reference, the half
-#   crate, converts with that instruction) fails here and passes on hardware.
+# - Bochs's F16C (`vcvtps2ph`) rounds exact ties away from zero, so f16's
+#   `converters_are_bit_exact_with_the_software_conversion` fails here at the AVX2 path,
+#   which converts with it, and passes on hardware.
 # - Bochs ignores SIGTERM, and several left running share this folder's files: the script
 #   stops its own with SIGKILL.
 set -euo pipefail

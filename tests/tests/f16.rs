@@ -1,6 +1,7 @@
 //! The f16 variant (half storage of weights and activations, f32 accumulation) against
-//! independent computations: the SIMD converters against the `half` crate's software
-//! conversion (bit-exact); the half-panel GEMM against the f32 GEMM on the widened panel
+//! independent computations: the converters against the `half` crate's software
+//! conversion (`*_const`: its plain `from_f32`/`to_f32` use the CPU's F16C where there is
+//! one, the instruction the SIMD paths use) (bit-exact); the half-panel GEMM against the f32 GEMM on the widened panel
 //! (bit-exact: widening is exact); the generated f16 kernels against the generic ones; the
 //! whole sam-tiny graph against the f32 engine within the tolerances of `tolerances.rs`.
 
@@ -38,21 +39,21 @@ fn converters_are_bit_exact_with_the_software_conversion() {
         floats.extend((0..200).map(|_| rng.normal() as f32 * 2f32.powi(e)));
     }
     // Exact ties between neighbouring halves (round to even).
-    floats.extend((0..2000u16).map(|b| (f16::from_bits(b + 0x3c00).to_f32() + f16::from_bits(b + 0x3c01).to_f32()) / 2.0));
+    floats.extend((0..2000u16).map(|b| (f16::from_bits(b + 0x3c00).to_f32_const() + f16::from_bits(b + 0x3c01).to_f32_const()) / 2.0));
     for isa in Isa::available() {
         let k = isa.kernels().unwrap();
         for len in [0usize, 1, 7, 8, 15, 16, 17, 33, halves.len()] {
             let mut got = vec![0f32; len];
             (k.gemm.h2f)(&halves[..len], &mut got);
             for (h, g) in halves[..len].iter().zip(&got) {
-                assert!(same_bits(h.to_f32(), *g), "{isa:?} h2f {:#06x}: {g} vs {}", h.to_bits(), h.to_f32());
+                assert!(same_bits(h.to_f32_const(), *g), "{isa:?} h2f {:#06x}: {g} vs {}", h.to_bits(), h.to_f32_const());
             }
         }
         for len in [1usize, 7, 8, 15, 16, 17, 33, floats.len()] {
             let mut got = vec![f16::ZERO; len];
             (k.f2h)(&floats[..len], &mut got);
             for (f, g) in floats[..len].iter().zip(&got) {
-                assert_eq!(g.to_bits(), f16::from_f32(*f).to_bits(), "{isa:?} f2h {f:e}");
+                assert_eq!(g.to_bits(), f16::from_f32_const(*f).to_bits(), "{isa:?} f2h {f:e}");
             }
         }
     }
