@@ -121,7 +121,7 @@ fn grouped_gemm_edge_shapes_on_every_isa() {
     }
 }
 
-/// The refinement window's correlation on edge shapes (one pixel, tails of the eight-pixel
+/// The refinement window's correlation on edge shapes (one pixel, tails of the 8- and 16-pixel
 /// blocks, channels not a multiple of eight): every ISA bit-exact against the scalar oracle,
 /// and the oracle within rounding of a plain f64 dot product.
 #[test]
