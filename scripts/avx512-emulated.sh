@@ -67,7 +67,7 @@ cp "$root"/models/sam-tiny.safetensors* "$rd$root/models/" 2>/dev/null || true
     echo '#!/bin/busybox sh'
     echo '/bin/busybox mount -t proc proc /proc'
     echo "cd $root/tests"
-    echo 'grep -o -w -E "avx512f|avx512bw|avx512vl|avx2|fma|f16c" /proc/cpuinfo 2>/dev/null | sort -u | tr "\n" " "; echo'
+    echo 'b=/bin/busybox; $b grep -o -w -E "avx512f|avx512bw|avx512vl|avx2|fma|f16c" /proc/cpuinfo | $b sort -u | $b tr "\n" " "; echo'
     while read -r b; do
         n="$(basename "$b")"
         cp "$b" "$rd/bin/$n"
@@ -76,7 +76,6 @@ cp "$root"/models/sam-tiny.safetensors* "$rd$root/models/" 2>/dev/null || true
     echo 'echo ALLDONE; /bin/busybox sleep 3; /bin/busybox poweroff -f'  # the sleep lets the console drain
 } > "$rd/init"
 chmod +x "$rd/init"
-mkdir -p "$rd/bin" && ln -sf busybox "$rd/bin/sh" && ln -sf busybox "$rd/bin/grep" && ln -sf busybox "$rd/bin/sort" && ln -sf busybox "$rd/bin/tr"
 (cd "$rd" && find . | cpio -o -H newc 2>/dev/null | gzip -1 > "$work/iso/isolinux/initrd.gz")
 cp "$work/vmlinuz" "$work/iso/isolinux/vmlinuz"
 cp /usr/lib/ISOLINUX/isolinux.bin /usr/lib/syslinux/modules/bios/ldlinux.c32 "$work/iso/isolinux/"

@@ -413,7 +413,8 @@ unsafe fn window_dots_avx512(d: &[f32], px: &[f32], out: &mut [f32]) {
     while p + 16 <= n {
         let mut s = [_mm512_setzero_ps(); 8];
         for c in (0..f8).step_by(8) {
-            let dv = pair(dp.add(c), dp.add(c));
+            let d8 = _mm512_castps256_ps512(_mm256_loadu_ps(dp.add(c)));
+            let dv = _mm512_shuffle_f32x4::<0x44>(d8, d8);
             for (j, sj) in s.iter_mut().enumerate() {
                 *sj = _mm512_add_ps(*sj, _mm512_mul_ps(dv, pair(pp.add((p + j) * f + c), pp.add((p + 8 + j) * f + c))));
             }
