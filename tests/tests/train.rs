@@ -124,7 +124,7 @@ fn wider_warps_still_give_valid_pairs() {
     let photos = photos();
     for (strength, shift) in [(0.5, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (1.0, 0.25), (1.0, 0.5), (2.0, 0.5)] {
         for seed in 0..20 {
-            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength, shift }, seed);
+            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength, shift, identity: 0.0 }, seed);
             assert!(p.queries.len() >= 16 && p.queries.len() == p.truth.len());
             for (q, t) in p.queries.iter().zip(&p.truth) {
                 assert!(q[0] < 64 && q[1] < 48, "query {q:?} outside the source");
@@ -144,7 +144,7 @@ fn shifted_targets_move_the_content() {
     let spread = |shift: f64| {
         let mut worst: f64 = 0.0;
         for seed in 0..40 {
-            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength: 1.0, shift }, seed);
+            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength: 1.0, shift, identity: 0.0 }, seed);
             let n = p.queries.len() as f64;
             let dx = p.queries.iter().zip(&p.truth).map(|(q, t)| t[0] as f64 - q[0] as f64).sum::<f64>() / n;
             worst = worst.max(dx.abs() / 64.0);
@@ -153,6 +153,29 @@ fn shifted_targets_move_the_content() {
     };
     let (still, moved) = (spread(0.0), spread(0.5));
     assert!(still < 0.12 && moved > 0.25, "largest mean horizontal displacement over 40 pairs: {still:.3} of the crop unshifted, {moved:.3} shifted");
+}
+
+/// An identity pair is the source crop matched with itself (same pixels, every query its
+/// own truth); a fraction of them leaves the other pairs warped, and none draws no extra
+/// numbers (old runs resume on the same pairs).
+#[test]
+fn identity_pairs_are_the_source_matched_with_itself() {
+    use sam_runtime::train::synth::{make_pair, Warp};
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    let w = |identity| Warp { identity, ..Warp::default() };
+    let mut same = 0;
+    for seed in 0..40 {
+        let p = make_pair(&spec, &photos, 64, 48, 64, w(1.0), seed);
+        assert!(p.source == p.target && p.queries.len() == 64);
+        assert!(p.queries.iter().zip(&p.truth).all(|(q, t)| q[0] < 64 && q[1] < 48 && t[0] == q[0] as f32 && t[1] == q[1] as f32));
+        let plain = make_pair(&spec, &photos, 64, 48, 64, Warp::default(), seed);
+        assert!(plain.source != plain.target);
+        let (a, b) = (make_pair(&spec, &photos, 64, 48, 64, w(0.0), seed), plain);
+        assert!(a.source == b.source && a.target == b.target && a.queries == b.queries && a.truth == b.truth);
+        same += usize::from(make_pair(&spec, &photos, 64, 48, 64, w(0.25), seed).source == make_pair(&spec, &photos, 64, 48, 64, w(0.25), seed).target);
+    }
+    assert!((3..=20).contains(&same), "{same} of 40 pairs at 0.25 are identity pairs");
 }
 
 /// The loss's fused cross-entropy against candle's differentiable composite (log_softmax,

@@ -251,12 +251,24 @@ struct TrainArgs {
     /// two crops share their centre, and the matcher learns that correspondents stay put.
     #[arg(long, default_value_t = 0.0)]
     shift: f64,
+    /// Fraction of pairs (0 to 1) whose target is the source crop itself, unwarped: the
+    /// warps never draw an image matched with itself.
+    #[arg(long, default_value_t = 0.0)]
+    identity: f64,
+    /// Take --init's backbone as it is (fine-tuning a trained matcher) instead of copying
+    /// its refinement CNN into it.
+    #[arg(long)]
+    keep_backbone: bool,
     /// Batches of the spec's L queries per pair in the match phase, sharing the pair's CNN
     /// encodings (a larger batch for less than its price).
     #[arg(long, default_value_t = 1)]
     query_batches: usize,
     #[arg(long, default_value_t = 200)]
     checkpoint_every: u64,
+    /// At every checkpoint also keep the weights as `weights.STEP.safetensors`, for
+    /// `sam weights average` over a run's end.
+    #[arg(long)]
+    snapshots: bool,
 }
 
 #[derive(Subcommand)]
@@ -306,7 +318,10 @@ fn train(a: TrainArgs) -> Result<(), String> {
     if !(a.shift.is_finite() && (0.0..=0.5).contains(&a.shift)) {
         return Err(format!("--shift must be in [0, 0.5], not {}", a.shift));
     }
-    cfg.warp = sam_runtime::train::synth::Warp { strength: a.warp, shift: a.shift };
+    if !(a.identity.is_finite() && (0.0..=1.0).contains(&a.identity)) {
+        return Err(format!("--identity must be in [0, 1], not {}", a.identity));
+    }
+    cfg.warp = sam_runtime::train::synth::Warp { strength: a.warp, shift: a.shift, identity: a.identity };
     cfg.restart = a.restart_at;
     if let Some(d) = a.decay {
         cfg.decay = d;
@@ -322,7 +337,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
         let init = match &a.init {
             Some(p) => {
                 let mut w = Weights::load(&spec, p).map_err(|e| e.to_string())?;
-                if phase == Phase::Match {
+                if phase == Phase::Match && !a.keep_backbone {
                     #[allow(clippy::type_complexity)]
                     let copies: Vec<(String, (Vec<usize>, Vec<f32>))> = w
                         .tensors
@@ -355,7 +370,11 @@ fn train(a: TrainArgs) -> Result<(), String> {
         .collect();
     let save = |tr: &Trainer, rows: &[(u64, f32)]| -> Result<(), String> {
         tr.save_checkpoint(&ckpt)?;
-        tr.weights().map_err(|e| e.to_string())?.save(&tr.spec.name, a.out.join("weights.safetensors")).map_err(|e| e.to_string())?;
+        let w = tr.weights().map_err(|e| e.to_string())?;
+        w.save(&tr.spec.name, a.out.join("weights.safetensors")).map_err(|e| e.to_string())?;
+        if a.snapshots {
+            w.save(&tr.spec.name, a.out.join(format!("weights.{}.safetensors", tr.step))).map_err(|e| e.to_string())?;
+        }
         let mut csv = String::from("step,loss\n");
         for (s, l) in rows {
             csv.push_str(&format!("{s},{l}\n"));

@@ -196,17 +196,21 @@ pub struct Warp {
     /// sits near its own position and the matcher can lean on the positional half alone;
     /// real pairs (homogr-BruggeTower, -Eiffel, -LePoint1) move by a third of the image.
     pub shift: f64,
+    /// Probability that the target is the source crop itself, the same pixels (a pair
+    /// matched with itself, which the warps above never draw: rotation, scale, jitter and
+    /// the target's blur are always on).
+    pub identity: f64,
 }
 
 impl Default for Warp {
     fn default() -> Warp {
-        Warp { strength: 1.0, shift: 0.0 }
+        Warp { strength: 1.0, shift: 0.0, identity: 0.0 }
     }
 }
 
 /// A random pair with at most `queries` queries (at least a quarter of them valid).
-/// `Warp::default()` draws the pairs the matcher was first trained on (a shift of 0 draws no
-/// extra numbers, so that old runs resume on the same pairs).
+/// `Warp::default()` draws the pairs the matcher was first trained on (a shift or identity
+/// of 0 draws no extra numbers, so that old runs resume on the same pairs).
 pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, queries: usize, w: Warp, seed: u64) -> Pair {
     let mut rng = SplitMix::new(seed);
     let warp = w.strength;
@@ -240,6 +244,12 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
         let Some(tgt_h) = from_points(&corners, &photo_pts) else { continue };
         let Some(photo_to_tgt) = invert(&tgt_h) else { continue };
         let source = render(spec, img, &src_h, width, height, &mut rng, false);
+        if w.identity > 0.0 && rng.uniform() < w.identity {
+            let qs: Vec<[usize; 2]> = (0..queries).map(|_| [(rng.next_u64() % width as u64) as usize, (rng.next_u64() % height as u64) as usize]).collect();
+            let truth = qs.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
+            let (channels, target) = (spec.input.color.channels(), source.clone());
+            return Pair { width, height, channels, source, target, queries: qs, truth };
+        }
         let target = render(spec, img, &tgt_h, width, height, &mut rng, true);
         let mut qs = Vec::with_capacity(queries);
         let mut truth = Vec::with_capacity(queries);
