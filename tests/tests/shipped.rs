@@ -199,9 +199,9 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 }
 
 /// Issue 4 asks that the mutual check keep every match of a pair matched with itself;
-/// the shipped model keeps 1127 of graf's 1280 (its forward match is more than 5 px off
-/// for 107 queries, `models/README.md` session 22), so this pins what it does: nearly all
-/// kept, the prewarp's identity homography adding nothing, and the kept ones right.
+/// the shipped model keeps 1166 of graf's 1280 (1127 before session 24's identity pairs;
+/// the rest miss in the forward match itself, `models/README.md` sessions 22 and 24), so
+/// this pins what it does: nine in ten kept, and the kept ones right.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
@@ -211,7 +211,7 @@ fn mutual_check_on_a_pair_matched_with_itself() {
     let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
     let right = kept.iter().filter(|x| (x.source[0] - x.target[0]).hypot(x.source[1] - x.target[1]) <= 5.0).count();
     eprintln!("{} of {} kept, {right} of them within 5 px of their query", kept.len(), res.matches.len());
-    assert!(kept.len() * 100 >= res.matches.len() * 85, "{} of {} kept", kept.len(), res.matches.len());
+    assert!(kept.len() * 100 >= res.matches.len() * 90, "{} of {} kept", kept.len(), res.matches.len());
     assert!(right * 100 >= kept.len() * 98, "{right} of {} kept within 5 px", kept.len());
 }
 
