@@ -173,7 +173,8 @@ fn identity_pairs_are_the_source_matched_with_itself() {
         assert!(plain.source != plain.target);
         let (a, b) = (make_pair(&spec, &photos, 64, 48, 64, w(0.0), seed), plain);
         assert!(a.source == b.source && a.target == b.target && a.queries == b.queries && a.truth == b.truth);
-        same += usize::from(make_pair(&spec, &photos, 64, 48, 64, w(0.25), seed).source == make_pair(&spec, &photos, 64, 48, 64, w(0.25), seed).target);
+        let mixed = make_pair(&spec, &photos, 64, 48, 64, w(0.25), seed);
+        same += usize::from(mixed.source == mixed.target);
     }
     assert!((3..=20).contains(&same), "{same} of 40 pairs at 0.25 are identity pairs");
 }

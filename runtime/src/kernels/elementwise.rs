@@ -313,16 +313,17 @@ pub(crate) fn window_dots_f32__scalar(d: &[f32], px: &[f32], out: &mut [f32]) {
     }
 }
 
-/// The in-lane part of an 8×8 transpose of eight registers (within each 128-bit lane:
-/// unpack pairs, then shuffle quads), written once for the 256- and 512-bit forms; the
-/// cross-lane step is each ISA's own.
+/// An 8×8 transpose of eight registers' 8-float groups, written once for the 256- and
+/// 512-bit forms: within each 128-bit lane unpack pairs, then shuffle quads; the cross-lane
+/// step (`|a, b| ...` for the low and the high halves) is each ISA's own. Element `l` of
+/// group `j` of the result is element `j` of group `l` of the input.
 #[cfg(target_arch = "x86_64")]
-macro_rules! in_lane_transpose {
-    ($lo:ident, $hi:ident, $shuffle:ident, $s:expr) => {{
+macro_rules! transpose8 {
+    ($lo:ident, $hi:ident, $shuffle:ident, |$a:ident, $b:ident| $cross_lo:expr, |$c:ident, $d:ident| $cross_hi:expr, $s:expr) => {{
         let s = $s;
         let (t0, t1, t2, t3) = ($lo(s[0], s[1]), $hi(s[0], s[1]), $lo(s[2], s[3]), $hi(s[2], s[3]));
         let (t4, t5, t6, t7) = ($lo(s[4], s[5]), $hi(s[4], s[5]), $lo(s[6], s[7]), $hi(s[6], s[7]));
-        [
+        let u = [
             $shuffle::<0x44>(t0, t2),
             $shuffle::<0xEE>(t0, t2),
             $shuffle::<0x44>(t1, t3),
@@ -331,7 +332,19 @@ macro_rules! in_lane_transpose {
             $shuffle::<0xEE>(t4, t6),
             $shuffle::<0x44>(t5, t7),
             $shuffle::<0xEE>(t5, t7),
-        ]
+        ];
+        #[rustfmt::skip]
+        let r = [
+            { let ($a, $b) = (u[0], u[4]); $cross_lo },
+            { let ($a, $b) = (u[1], u[5]); $cross_lo },
+            { let ($a, $b) = (u[2], u[6]); $cross_lo },
+            { let ($a, $b) = (u[3], u[7]); $cross_lo },
+            { let ($c, $d) = (u[0], u[4]); $cross_hi },
+            { let ($c, $d) = (u[1], u[5]); $cross_hi },
+            { let ($c, $d) = (u[2], u[6]); $cross_hi },
+            { let ($c, $d) = (u[3], u[7]); $cross_hi },
+        ];
+        r
     }};
 }
 
@@ -355,17 +368,14 @@ unsafe fn window_dots_avx2(d: &[f32], px: &[f32], out: &mut [f32]) {
             }
         }
         // 8×8 transpose: r[l] holds lane l of the eight pixels' sums.
-        let [u0, u1, u2, u3, u4, u5, u6, u7] = in_lane_transpose!(_mm256_unpacklo_ps, _mm256_unpackhi_ps, _mm256_shuffle_ps, s);
-        let r = [
-            _mm256_permute2f128_ps::<0x20>(u0, u4),
-            _mm256_permute2f128_ps::<0x20>(u1, u5),
-            _mm256_permute2f128_ps::<0x20>(u2, u6),
-            _mm256_permute2f128_ps::<0x20>(u3, u7),
-            _mm256_permute2f128_ps::<0x31>(u0, u4),
-            _mm256_permute2f128_ps::<0x31>(u1, u5),
-            _mm256_permute2f128_ps::<0x31>(u2, u6),
-            _mm256_permute2f128_ps::<0x31>(u3, u7),
-        ];
+        let r = transpose8!(
+            _mm256_unpacklo_ps,
+            _mm256_unpackhi_ps,
+            _mm256_shuffle_ps,
+            |a, b| _mm256_permute2f128_ps::<0x20>(a, b),
+            |a, b| _mm256_permute2f128_ps::<0x31>(a, b),
+            s
+        );
         let mut t = _mm256_setzero_ps();
         for v in r {
             t = _mm256_add_ps(t, v);
@@ -419,17 +429,14 @@ unsafe fn window_dots_avx512(d: &[f32], px: &[f32], out: &mut [f32]) {
                 *sj = _mm512_add_ps(*sj, _mm512_mul_ps(dv, pair(pp.add((p + j) * f + c), pp.add((p + 8 + j) * f + c))));
             }
         }
-        let [u0, u1, u2, u3, u4, u5, u6, u7] = in_lane_transpose!(_mm512_unpacklo_ps, _mm512_unpackhi_ps, _mm512_shuffle_ps, s);
-        let r = [
-            _mm512_permutex2var_ps(u0, lo_idx, u4),
-            _mm512_permutex2var_ps(u1, lo_idx, u5),
-            _mm512_permutex2var_ps(u2, lo_idx, u6),
-            _mm512_permutex2var_ps(u3, lo_idx, u7),
-            _mm512_permutex2var_ps(u0, hi_idx, u4),
-            _mm512_permutex2var_ps(u1, hi_idx, u5),
-            _mm512_permutex2var_ps(u2, hi_idx, u6),
-            _mm512_permutex2var_ps(u3, hi_idx, u7),
-        ];
+        let r = transpose8!(
+            _mm512_unpacklo_ps,
+            _mm512_unpackhi_ps,
+            _mm512_shuffle_ps,
+            |a, b| _mm512_permutex2var_ps(a, lo_idx, b),
+            |a, b| _mm512_permutex2var_ps(a, hi_idx, b),
+            s
+        );
         let mut t = _mm512_setzero_ps();
         for v in r {
             t = _mm512_add_ps(t, v);
