@@ -333,7 +333,11 @@ impl Spec {
                 Some(side) => format!("on its own input (longer side up to {side}, the window scaled with it)"),
                 None => "at the network input's resolution".to_string(),
             };
-            let _ = writeln!(s, "refinement: FPN -> {} channels {at}, window {}x{}", r.fpn_channels, r.window, r.window);
+            let pick = match r.argmax {
+                WindowArgmax::Dot => "dot",
+                WindowArgmax::MaxNorm => "max-norm",
+            };
+            let _ = writeln!(s, "refinement: FPN -> {} channels {at}, window {}x{} ({pick} argmax)", r.fpn_channels, r.window, r.window);
         } else {
             let _ = writeln!(s, "refinement: disabled");
         }

@@ -191,6 +191,21 @@ pub enum Upsample {
     Bilinear,
 }
 
+/// How the refinement picks its pixel in the window.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WindowArgmax {
+    /// The highest dot product with the query's descriptor (the paper's).
+    #[default]
+    Dot,
+    /// The highest dot divided by the larger of the two feature norms (the query's and
+    /// the target pixel's): the cosine times the smaller norm. The query's own feature
+    /// wins over any pixel merely larger along it (an image matched with itself refines to
+    /// the query's pixel), and a weak pixel pointing its way still ranks below a strong
+    /// one. The logit that ranks candidates stays the dot.
+    MaxNorm,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Refinement {
@@ -221,6 +236,9 @@ pub struct Refinement {
     /// default). At most 7.
     #[serde(default = "one")]
     pub candidates: usize,
+    /// The window's argmax (absent: the dot product's).
+    #[serde(default)]
+    pub argmax: WindowArgmax,
 }
 
 fn one() -> usize {

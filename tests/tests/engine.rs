@@ -72,7 +72,7 @@ fn check_against_reference(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u3
                 let (er, rr) = (r.matches.refined[i], ro.refined[i]);
                 // Window ties aside, the refined match is the same pixel.
                 if er != rr {
-                    let wm: Vec<f32> = ro.window_maps.as_ref().unwrap().get(i).unwrap().to_vec1().unwrap();
+                    let wm: Vec<f32> = ro.window_ranks.as_ref().unwrap().get(i).unwrap().to_vec1().unwrap();
                     let best = wm.iter().cloned().fold(f32::MIN, f32::max);
                     let mut sorted = wm.clone();
                     sorted.sort_by(|a, b| b.partial_cmp(a).unwrap());
@@ -151,7 +151,7 @@ fn a_finer_refinement_input_matches_the_reference() {
     sam.refine_from(&mut rs, &tensor(&sr)).unwrap();
     sam.refine_from(&mut rt, &tensor(&tr)).unwrap();
     let ro = sam.match_batch(&rs, &rt, &q, None).unwrap();
-    let wm: Vec<Vec<f32>> = ro.window_maps.as_ref().unwrap().to_vec2().unwrap();
+    let wm: Vec<Vec<f32>> = ro.window_ranks.as_ref().unwrap().to_vec2().unwrap();
     assert_eq!(wm[0].len(), 27 * 27);
     for isa in Isa::available() {
         let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, direct_conv: false }).unwrap();

@@ -16,7 +16,7 @@ use sam_runtime::engine::{BatchMatches, EncodedImage, Engine, EngineOptions};
 use sam_runtime::kernels::{f16, pack_b, packed_len, Buf, Elem, Isa, Panels};
 use sam_runtime::pipeline::{load_image, prepare, Prepared};
 use sam_runtime::weights::{self, SplitMix};
-use sam_spec::Spec;
+use sam_spec::{Spec, WindowArgmax};
 
 use common::tolerances::{F16_MAP_REL, F16_WINDOW_REL};
 
@@ -205,7 +205,13 @@ fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32
             let (x, y) = (c[0] as isize + dx, c[1] as isize + dy);
             if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
                 let p = &r.tgt.refine[(y as usize * w + x as usize) * f..][..f];
-                s.push(desc.iter().zip(p).map(|(a, b)| a * b).sum());
+                let dot: f32 = desc.iter().zip(p).map(|(a, b)| a * b).sum();
+                // What the window's argmax ranks.
+                let norm = |v: &[f32]| v.iter().map(|a| a * a).sum::<f32>().sqrt();
+                s.push(match spec.refinement.argmax {
+                    WindowArgmax::Dot => dot,
+                    WindowArgmax::MaxNorm => dot / norm(desc).max(norm(p)),
+                });
             }
         }
     }

@@ -147,6 +147,44 @@ fn window_dots_edge_shapes_on_every_isa() {
     }
 }
 
+/// The refinement's argmax, hand-derived: a query descriptor (1, 0, 0) against a 3×3 target
+/// whose centre is the same feature (dot 1, max-norm score 1 / max(1, 1) = 1), with a pixel
+/// larger and off its direction, (2, 2, 0) (dot 2, 2 / 2.83 = 0.71), one weaker along it,
+/// (0.5, 0, 0) (dot 0.5, 0.5 / 1: a plain cosine would tie it with the centre, and take it,
+/// first in raster order), a zero pixel and (0.25, 0.25, 0.25) elsewhere. The dot's argmax
+/// takes the larger pixel, the max-norm's the identical one, its score still the dot (1);
+/// every ISA, and the inverse norms against f64.
+#[test]
+fn the_window_argmax_by_dot_and_by_max_norm() {
+    use sam_runtime::engine::ops;
+    use sam_runtime::engine::threads::{PerThread, Threads};
+    use sam_runtime::kernels::Buf;
+    let (w, h, f) = (3usize, 3usize, 3usize);
+    let mut tgt = vec![0.25f32; w * h * f];
+    tgt[0..f].fill(0.0);
+    tgt[f..2 * f].copy_from_slice(&[0.5, 0.0, 0.0]);
+    tgt[4 * f..5 * f].copy_from_slice(&[1.0, 0.0, 0.0]);
+    tgt[5 * f..6 * f].copy_from_slice(&[2.0, 2.0, 0.0]);
+    let src = [1.0f32, 0.0, 0.0];
+    let th = Threads::new(2).unwrap();
+    let stage = PerThread::new(th.count(), || Buf::zeroed(64));
+    for isa in Isa::available() {
+        let kern = isa.kernels().unwrap();
+        let mut inv = vec![0f32; w * h];
+        ops::inv_norms(&kern, &th, &tgt, f, &mut inv, &stage);
+        for (p, &v) in inv.iter().enumerate() {
+            let n = tgt[p * f..(p + 1) * f].iter().map(|&x| x as f64 * x as f64).sum::<f64>().sqrt();
+            let want = if n == 0.0 { 1.0 / f32::MIN_POSITIVE as f64 } else { 1.0 / n };
+            assert!((v as f64 - want).abs() <= 1e-6 * want, "{isa:?} pixel {p}: {v} vs {want}");
+        }
+        for (by, want_px, want_score) in [(None, [2.0, 1.0], 2.0), (Some(&inv[..]), [1.0, 1.0], 1.0)] {
+            let (mut out, mut score, mut order) = ([[0f32; 2]], [0f32], Vec::new());
+            ops::refine(&kern, &th, &src, &tgt, 1, w, h, f, 3, &[[0, 0]], &[[1.0, 1.0]], by, &mut out, &mut score, &mut order, &stage);
+            assert_eq!((out[0], score[0]), (want_px, want_score), "{isa:?} max-norm {}", by.is_some());
+        }
+    }
+}
+
 #[test]
 fn exp_and_gelu_worst_errors_on_a_sweep() {
     let oracle = Isa::Scalar.kernels().unwrap();

@@ -54,7 +54,7 @@ fn shipped_weights_give_the_same_matches_in_reference_and_engine() {
     }
     eng.match_batch(&mut ws, &es, &mut et, &q, &mut out, None).unwrap();
     let maps: Vec<Vec<f32>> = ro.maps.to_vec2().unwrap();
-    let windows: Vec<Vec<f32>> = ro.window_maps.as_ref().unwrap().to_vec2().unwrap();
+    let windows: Vec<Vec<f32>> = ro.window_ranks.as_ref().unwrap().to_vec2().unwrap();
     let (mut same, mut refined_same) = (0, 0);
     for i in 0..q.len() {
         if out.cells[i] == ro.cells[i] {
@@ -200,19 +200,28 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 
 /// Issue 4 asks that the mutual check keep every match of a pair matched with itself;
 /// the shipped model keeps 1166 of graf's 1280 (1127 before session 24's identity pairs;
-/// the rest miss in the forward match itself, `models/README.md` sessions 22 and 24), so
-/// this pins what it does: nine in ten kept, and the kept ones right.
+/// the rest miss in the forward match itself: the window's dot argmax lands beside the
+/// identical pixel, `models/README.md` sessions 22, 24 and 25), so this pins what it does:
+/// nine in ten kept, and the kept ones right. With the spec's max-norm window argmax, whose
+/// best pixel for a query's own feature is that pixel, the same weights keep 1277 (not the
+/// default: the homography AUC fell, session 25): 99 in 100 asked.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
-    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
+    use sam_spec::WindowArgmax;
     let src = load_image(common::data_dir().join("homography/graf/1.png")).unwrap();
-    let mut m = Matcher::<f32>::embedded(MatchOptions { mutual: true, ..Default::default() }).unwrap();
-    let res = m.match_grid(&src, &src, 8).unwrap();
-    let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
-    let right = kept.iter().filter(|x| (x.source[0] - x.target[0]).hypot(x.source[1] - x.target[1]) <= 5.0).count();
-    eprintln!("{} of {} kept, {right} of them within 5 px of their query", kept.len(), res.matches.len());
-    assert!(kept.len() * 100 >= res.matches.len() * 90, "{} of {} kept", kept.len(), res.matches.len());
-    assert!(right * 100 >= kept.len() * 98, "{right} of {} kept within 5 px", kept.len());
+    let opts = || MatchOptions { mutual: true, ..Default::default() };
+    let (mut spec, bytes) = default_model().unwrap();
+    assert_eq!(spec.refinement.argmax, WindowArgmax::Dot);
+    spec.refinement.argmax = WindowArgmax::MaxNorm;
+    for (mut m, floor) in [(Matcher::<f32>::embedded(opts()).unwrap(), 90), (Matcher::<f32>::from_bytes(&spec, bytes, opts()).unwrap(), 99)] {
+        let res = m.match_grid(&src, &src, 8).unwrap();
+        let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
+        let right = kept.iter().filter(|x| (x.source[0] - x.target[0]).hypot(x.source[1] - x.target[1]) <= 5.0).count();
+        eprintln!("{:?}: {} of {} kept, {right} of them within 5 px of their query", m.spec().refinement.argmax, kept.len(), res.matches.len());
+        assert!(kept.len() * 100 >= res.matches.len() * floor, "{} of {} kept", kept.len(), res.matches.len());
+        assert!(right * 100 >= kept.len() * 98, "{right} of {} kept within 5 px", kept.len());
+    }
 }
 
 /// The matcher keeps a pair's encodings between its passes (the prewarp re-encodes only

@@ -135,6 +135,9 @@ pub struct EncodedImage<E = f32> {
     pub refine: Buf<E>,
     pub refine_width: usize,
     pub refine_height: usize,
+    /// Each refinement pixel's inverse feature norm, for the max-norm window argmax (empty
+    /// with the dot's).
+    refine_inv: Buf<f32>,
     target_ready: bool,
     in_kp: Buf<E>,
     in_vp: Buf<E>,
@@ -152,7 +155,7 @@ impl<E: Zeroed> EncodedImage<E> {
     /// Bytes of the buffers' capacity.
     pub fn bytes(&self) -> usize {
         let n: usize = [&self.tokens, &self.refine, &self.in_kp, &self.in_vp, &self.out_q].iter().map(|v| v.capacity()).sum();
-        n * std::mem::size_of::<E>()
+        n * std::mem::size_of::<E>() + self.refine_inv.capacity() * 4
     }
 }
 
@@ -452,6 +455,16 @@ impl<E: Elem> Engine<E> {
             out.refine.ensure(w * h * fc);
             self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
             (out.refine_width, out.refine_height) = (w, h);
+            self.refine_norms(ws, out);
+        }
+    }
+
+    /// [`ops::inv_norms`] of the refinement features, for the max-norm window argmax.
+    fn refine_norms(&self, ws: &Workspace<E>, out: &mut EncodedImage<E>) {
+        if self.spec.refinement.argmax == sam_spec::WindowArgmax::MaxNorm {
+            let n = out.refine_width * out.refine_height;
+            out.refine_inv.ensure(n);
+            ops::inv_norms(&self.kern, &self.th, &out.refine, self.spec.refinement.fpn_channels, &mut out.refine_inv[..n], &ws.stage);
         }
     }
 
@@ -472,6 +485,7 @@ impl<E: Elem> Engine<E> {
         out.refine.ensure(w * h * fc);
         self.run_cnn(cnn, h, w, c, ws, Some((laterals, &mut out.refine)));
         (out.refine_width, out.refine_height) = (w, h);
+        self.refine_norms(ws, out);
         Ok(())
     }
 
@@ -815,7 +829,9 @@ impl<E: Elem> Engine<E> {
         if per == 0 || per > MAX_CANDIDATES || [out.cells.len(), out.scores.len(), out.coarse.len(), out.refined.len()].iter().any(|&n| n != lq) || out.candidates.len() != lq * per {
             return Err(EngineError::Candidates { queries: lq, per, cells: out.cells.len(), candidates: out.candidates.len() });
         }
-        if source.refine_width == 0 || target.refine_width == 0 {
+        let max_norm = self.spec.refinement.argmax == sam_spec::WindowArgmax::MaxNorm;
+        // (Norms missing: encoded by an engine of another spec.)
+        if source.refine_width == 0 || target.refine_width == 0 || (max_norm && target.refine_inv.len() < target.refine_width * target.refine_height) {
             return Err(EngineError::NotRefined);
         }
         for &[x, y] in queries {
@@ -841,7 +857,7 @@ impl<E: Elem> Engine<E> {
         ws.fine_r.resize(nc, [0.0; 2]);
         ws.fine_s.resize(nc, 0.0);
         ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
-            s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
+            s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, max_norm.then(|| &target.refine_inv[..]), &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
         let rs = s.refinement.scale as f32;
         ws.ranked.clear();
         for i in 0..lq {

@@ -654,10 +654,32 @@ pub fn top_cells_into(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut [us
     found
 }
 
+/// Each pixel's inverse feature norm for the max-norm window argmax: `1 / max(|x|,
+/// MIN_POSITIVE)`, |x|² the window correlation's own dot of the pixel with itself (a
+/// one-pixel call is the oracle's order on every ISA: the same bits).
+pub fn inv_norms<E: Elem>(kern: &Kernels, th: &Threads, feats: &[E], f: usize, out: &mut [f32], stage: &Stage) {
+    let n = out.len();
+    let optr = SyncPtr::new(out);
+    let per = 4096;
+    th.run(n.div_ceil(per), &|task, slot| {
+        let (p0, p1) = (task * per, ((task + 1) * per).min(n));
+        // SAFETY: one task per slot at a time; the task owns out[p0..p1].
+        let (buf, o) = unsafe { (stage.get(slot), optr.slice(p0, p1 - p0)) };
+        let mut sq = [0f32];
+        for (p, v) in (p0..p1).zip(o.iter_mut()) {
+            let x = read(kern, &feats[p * f..(p + 1) * f], buf);
+            (kern.window_dots)(x, x, &mut sq);
+            *v = 1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE);
+        }
+    });
+}
+
 /// Refinement: per query, the source FPN descriptor at the query pixel against the target
 /// FPN features in the `win × win` window around the coarse match; the best (first on
 /// ties, positions outside the image skipped) is the refined match, its score (the dot
-/// product) in `scores`.
+/// product) in `scores`. With `inv` (the target's [`inv_norms`]) the best is by the dot
+/// over the larger of the query's and the pixel's norms (the smaller inverse norm); the
+/// score stays the dot.
 #[allow(clippy::too_many_arguments)]
 pub fn refine<E: Elem>(
     kern: &Kernels,
@@ -671,6 +693,7 @@ pub fn refine<E: Elem>(
     win: usize,
     queries: &[[usize; 2]],
     coarse: &[[f32; 2]],
+    inv: Option<&[f32]>,
     out: &mut [[f32; 2]],
     scores: &mut [f32],
     order: &mut Vec<usize>,
@@ -703,7 +726,14 @@ pub fn refine<E: Elem>(
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
             let [cx, cy] = window_centre(coarse[i], tw, thh);
-            let mut best = (f32::NEG_INFINITY, [cx as f32, cy as f32]);
+            // The query's inverse norm, as `inv_norms` computes it.
+            let inv_q = inv.map(|_| {
+                let mut sq = [0f32];
+                (kern.window_dots)(desc, desc, &mut sq);
+                1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE)
+            });
+            // (rank, dot, pixel)
+            let mut best = (f32::NEG_INFINITY, f32::NEG_INFINITY, [cx as f32, cy as f32]);
             let (x0, x1) = ((cx as isize - r).max(0) as usize, ((cx as isize + r + 1) as usize).min(tw));
             for dy in -r..=r {
                 let y = cy as isize + dy;
@@ -716,16 +746,20 @@ pub fn refine<E: Elem>(
                     let p = (y * tw + a) * f;
                     (kern.window_dots)(desc, read(kern, &tgt[p..p + n * f], tb), &mut dots[..n]);
                     for (j, &score) in dots[..n].iter().enumerate() {
-                        if score > best.0 {
-                            best = (score, [(a + j) as f32, y as f32]);
+                        let rank = match (inv, inv_q) {
+                            (Some(v), Some(iq)) => score * v[y * tw + a + j].min(iq),
+                            _ => score,
+                        };
+                        if rank > best.0 {
+                            best = (rank, score, [(a + j) as f32, y as f32]);
                         }
                     }
                 }
             }
             // SAFETY: the task owns entries order[i0..i1] of both.
             unsafe {
-                *(optr as *mut [f32; 2]).add(i) = best.1;
-                *(sptr as *mut f32).add(i) = best.0;
+                *(optr as *mut [f32; 2]).add(i) = best.2;
+                *(sptr as *mut f32).add(i) = best.1;
             }
         }
     });

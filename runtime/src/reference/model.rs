@@ -2,7 +2,7 @@
 
 use candle_core::{bail, DType, Device, Result, Tensor, D};
 use candle_nn::VarBuilder;
-use sam_spec::{Layout, Spec, TOKEN_STRIDE};
+use sam_spec::{Layout, Spec, WindowArgmax, TOKEN_STRIDE};
 
 use super::attention::AttentionBlock;
 use super::cnn::{Cnn, Fpn, Mode};
@@ -199,6 +199,8 @@ pub struct Outputs {
     pub coarse: Vec<[f32; 2]>,
     /// Window correlation maps `[Lq, window²]` (masked outside the image) when refining.
     pub window_maps: Option<Tensor>,
+    /// What the window's argmax ranks (`[Lq, window²]`): the maps, or the max-norm's scores.
+    pub window_ranks: Option<Tensor>,
     /// Refined matches, network pixels (x, y); the coarse ones without refinement.
     pub refined: Vec<[f32; 2]>,
     /// Each query's refinement candidates (cell, refined match), best (map logit + window
@@ -213,6 +215,7 @@ pub struct Refiner {
     cnn: Cnn,
     fpn: Fpn,
     scale: f64,
+    argmax: WindowArgmax,
 }
 
 /// Masked scores: far below any real score, finite so that softmax stays defined.
@@ -226,6 +229,7 @@ impl Refiner {
             cnn: Cnn::new(vb.pp("cnn"), cnn_spec, spec.input.color.channels())?,
             fpn: Fpn::new(vb.pp("fpn"), cnn_spec, r.fpn_channels, r.fpn_upsample)?,
             scale: r.scale,
+            argmax: r.argmax,
         })
     }
 
@@ -235,8 +239,10 @@ impl Refiner {
         self.fpn.forward(&taps, h, w)
     }
 
-    /// Returns the window maps `[Lq, window²]` and the refined pixel of each query, in
-    /// windows of side `window` (odd: the spec's, or scaled for finer features).
+    /// Returns the window maps `[Lq, window²]`, the scores their argmax is taken over (the
+    /// maps, or with the max-norm argmax each dot over the larger of the query's and the
+    /// pixel's norms, times the scale) and the refined pixel of each query, in windows of side `window` (odd: the
+    /// spec's, or scaled for finer features).
     pub fn refine(
         &self,
         source: &Tensor,
@@ -244,7 +250,7 @@ impl Refiner {
         queries: &[[usize; 2]],
         coarse: &[[f32; 2]],
         window: usize,
-    ) -> Result<(Tensor, Vec<[f32; 2]>)> {
+    ) -> Result<(Tensor, Tensor, Vec<[f32; 2]>)> {
         let (_, f, h, w) = target.dims4()?;
         let flat = |t: &Tensor| -> Result<Tensor> { t.reshape((f, h * w))?.t()?.contiguous() };
         let (src, tgt) = (flat(source)?, flat(target)?);
@@ -271,8 +277,17 @@ impl Refiner {
         let qidx = Tensor::from_vec(qidx, lq, dev)?;
         let win = tgt.index_select(&idx, 0)?.reshape((lq, ww, f))?;
         let desc = src.index_select(&qidx, 0)?.unsqueeze(2)?; // [lq, f, 1]
-        let maps = ((win.matmul(&desc)?.squeeze(2)? * self.scale)? + mask)?;
-        let best: Vec<u32> = maps.argmax(D::Minus1)?.to_vec1()?;
+        let dots = win.matmul(&desc)?.squeeze(2)?;
+        let maps = ((&dots * self.scale)? + &mask)?;
+        let ranks = match self.argmax {
+            WindowArgmax::Dot => maps.clone(),
+            WindowArgmax::MaxNorm => {
+                let inv = |t: &Tensor| -> Result<Tensor> { t.sqr()?.sum(D::Minus1)?.sqrt()?.clamp(f32::MIN_POSITIVE, f32::MAX)?.recip() };
+                let (it, iq) = (inv(&win)?, inv(&desc.squeeze(2)?)?.unsqueeze(1)?);
+                (((dots * it.broadcast_minimum(&iq)?)? * self.scale)? + mask)?
+            }
+        };
+        let best: Vec<u32> = ranks.argmax(D::Minus1)?.to_vec1()?;
         let refined = best
             .iter()
             .zip(coarse)
@@ -282,7 +297,7 @@ impl Refiner {
                 [(cx as isize + dx) as f32, (cy as isize + dy) as f32]
             })
             .collect();
-        Ok((maps, refined))
+        Ok((maps, ranks, refined))
     }
 }
 
@@ -446,8 +461,9 @@ impl Sam {
                         c.push([cx * tx, cy * ty]);
                     }
                 }
-                let (m, p) = r.refine(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
-                let best: Vec<f32> = m.max(D::Minus1)?.to_vec1()?;
+                let (m, rk, p) = r.refine(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
+                // The window logit: the map at the refined pixel.
+                let best: Vec<f32> = m.gather(&rk.argmax_keepdim(D::Minus1)?, D::Minus1)?.squeeze(1)?.to_vec1()?;
                 // Per query, the candidates by map logit + window logit, highest first (a
                 // stable sort: the first on ties).
                 // The kept candidate's window map (its index among all windows) per query.
@@ -465,14 +481,15 @@ impl Sam {
                 let cells: Vec<usize> = ranked.iter().map(|r| r[0].0).collect();
                 let coarse = cells.iter().map(|&c| cell_centre(c / tw, c % tw)).collect();
                 let refined = ranked.iter().map(|r| r[0].1).collect();
-                (Some(m.index_select(&idx, 0)?), refined, cells, coarse, ranked)
+                (Some((m.index_select(&idx, 0)?, rk.index_select(&idx, 0)?)), refined, cells, coarse, ranked)
             }
             _ => {
                 let ranked = cells.iter().zip(&coarse).map(|(&c, &x)| vec![(c, x)]).collect();
                 (None, coarse.clone(), cells, coarse, ranked)
             }
         };
-        Ok(Outputs { descriptors, stack, maps, cells, coarse, window_maps, refined, candidates })
+        let (window_maps, window_ranks) = window_maps.unzip();
+        Ok(Outputs { descriptors, stack, maps, cells, coarse, window_maps, window_ranks, refined, candidates })
     }
 
     /// Source and target images `[1, C, H, W]` and one batch of queries.

@@ -59,6 +59,11 @@ pub fn tiny_ablations() -> [(&'static str, Spec); 3] {
     [("dense", dense), ("add", add), ("bare", bare)].map(|(n, t)| {
         let mut s = Spec::from_toml_str(&t).unwrap();
         s.input.longer_side = 128;
+        // The dense one refines by the max-norm window argmax (the others by the shipped
+        // spec's dot), so that both meet the reference.
+        if n == "dense" {
+            s.refinement.argmax = sam_spec::WindowArgmax::MaxNorm;
+        }
         s.validate().unwrap();
         (n, s)
     })

@@ -37,8 +37,9 @@ pub const GELU_ABS: f64 = 2e-6;
 pub const F16_MAP_REL: f32 = 1e-2;
 
 /// f16 vs f32: a refined match may differ only where the f32 window's best two scores are
-/// closer than this, relative to the best (window scores are unnormalised dot products).
-/// Worst observed at a difference: 2.5e-4.
+/// closer than this, relative to the best (the scores the window's argmax ranks: dot
+/// products, or the max-norm's). Worst observed at a difference: 3.3e-4 (the max-norm
+/// ablation; 2.2e-4 with the dot).
 pub const F16_WINDOW_REL: f32 = 2e-3;
 
 /// FPN upsample + add (nearest, bilinear) and the reference's bilinear form vs candle's
