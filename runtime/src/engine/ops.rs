@@ -665,13 +665,17 @@ pub fn inv_norms<E: Elem>(kern: &Kernels, th: &Threads, feats: &[E], f: usize, o
         let (p0, p1) = (task * per, ((task + 1) * per).min(n));
         // SAFETY: one task per slot at a time; the task owns out[p0..p1].
         let (buf, o) = unsafe { (stage.get(slot), optr.slice(p0, p1 - p0)) };
-        let mut sq = [0f32];
         for (p, v) in (p0..p1).zip(o.iter_mut()) {
-            let x = read(kern, &feats[p * f..(p + 1) * f], buf);
-            (kern.window_dots)(x, x, &mut sq);
-            *v = 1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE);
+            *v = inv_norm(kern, read(kern, &feats[p * f..(p + 1) * f], buf));
         }
     });
+}
+
+#[inline]
+fn inv_norm(kern: &Kernels, x: &[f32]) -> f32 {
+    let mut sq = [0f32];
+    (kern.window_dots)(x, x, &mut sq);
+    1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE)
 }
 
 /// Refinement: per query, the source FPN descriptor at the query pixel against the target
@@ -726,12 +730,7 @@ pub fn refine<E: Elem>(
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
             let [cx, cy] = window_centre(coarse[i], tw, thh);
-            // The query's inverse norm, as `inv_norms` computes it.
-            let inv_q = inv.map(|_| {
-                let mut sq = [0f32];
-                (kern.window_dots)(desc, desc, &mut sq);
-                1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE)
-            });
+            let inv_q = inv.map(|_| inv_norm(kern, desc));
             // (rank, dot, pixel)
             let mut best = (f32::NEG_INFINITY, f32::NEG_INFINITY, [cx as f32, cy as f32]);
             let (x0, x1) = ((cx as isize - r).max(0) as usize, ((cx as isize + r + 1) as usize).min(tw));
