@@ -199,6 +199,8 @@ fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32
     let (w, h) = (r.tgt.width, r.tgt.height);
     let desc = &r.src.refine[(q[1] * r.src.width + q[0]) * f..][..f];
     let c = ops::window_centre(centre, w, h);
+    let norm = |v: &[f32]| v.iter().map(|a| a * a).sum::<f32>().sqrt();
+    let desc_norm = norm(desc);
     let mut s: Vec<f32> = Vec::new();
     for dy in -(win / 2)..=win / 2 {
         for dx in -(win / 2)..=win / 2 {
@@ -207,10 +209,9 @@ fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32
                 let p = &r.tgt.refine[(y as usize * w + x as usize) * f..][..f];
                 let dot: f32 = desc.iter().zip(p).map(|(a, b)| a * b).sum();
                 // What the window's argmax ranks.
-                let norm = |v: &[f32]| v.iter().map(|a| a * a).sum::<f32>().sqrt();
                 s.push(match spec.refinement.argmax {
                     WindowArgmax::Dot => dot,
-                    WindowArgmax::MaxNorm => dot / norm(desc).max(norm(p)),
+                    WindowArgmax::MaxNorm => dot / desc_norm.max(norm(p)),
                 });
             }
         }

@@ -730,7 +730,8 @@ pub fn refine<E: Elem>(
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
             let [cx, cy] = window_centre(coarse[i], tw, thh);
-            let inv_q = inv.map(|_| inv_norm(kern, desc));
+            // The target's inverse norms and the query's.
+            let by_norm = inv.map(|v| (v, inv_norm(kern, desc)));
             // (rank, dot, pixel)
             let mut best = (f32::NEG_INFINITY, f32::NEG_INFINITY, [cx as f32, cy as f32]);
             let (x0, x1) = ((cx as isize - r).max(0) as usize, ((cx as isize + r + 1) as usize).min(tw));
@@ -745,10 +746,7 @@ pub fn refine<E: Elem>(
                     let p = (y * tw + a) * f;
                     (kern.window_dots)(desc, read(kern, &tgt[p..p + n * f], tb), &mut dots[..n]);
                     for (j, &score) in dots[..n].iter().enumerate() {
-                        let rank = match (inv, inv_q) {
-                            (Some(v), Some(iq)) => score * v[y * tw + a + j].min(iq),
-                            _ => score,
-                        };
+                        let rank = by_norm.map_or(score, |(v, iq)| score * v[y * tw + a + j].min(iq));
                         if rank > best.0 {
                             best = (rank, score, [(a + j) as f32, y as f32]);
                         }

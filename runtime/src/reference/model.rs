@@ -241,8 +241,8 @@ impl Refiner {
 
     /// Returns the window maps `[Lq, window²]`, the scores their argmax is taken over (the
     /// maps, or with the max-norm argmax each dot over the larger of the query's and the
-    /// pixel's norms, times the scale) and the refined pixel of each query, in windows of side `window` (odd: the
-    /// spec's, or scaled for finer features).
+    /// pixel's norms, times the scale) and the refined pixel of each query, in windows of
+    /// side `window` (odd: the spec's, or scaled for finer features).
     pub fn refine(
         &self,
         source: &Tensor,
