@@ -83,14 +83,15 @@ pub struct MatchOptions {
     /// With the mutual check: match again with one image warped into the other's frame by
     /// the homography (RANSAC, 3 px) of the first pass's mutual matches, in both
     /// directions (the target into the source's frame, the source into the target's), and
-    /// keep whichever of the three passes has the most mutual matches; where the first
-    /// pass gives no homography, the same from the pair matched at half and at twice the
-    /// scale (the target's central half zoomed, or the target shrunk). Not the paper's:
+    /// keep whichever of the three passes has the most mutual matches; where the best has
+    /// fewer inliers of the same homography fit than 5% of the queries, also the same from the pair
+    /// matched at half and at twice the scale (the target's central half zoomed, or the
+    /// target shrunk). Not the paper's:
     /// the matcher, trained on near-centred warps, matches a pair far better once it is
     /// roughly aligned (a guided second pass, as coarse-to-fine matchers re-match after a
     /// global fit); the homography is only a prior, so a non-planar scene still gains
-    /// where it is roughly planar. Three passes' cost, up to nine where the first gives
-    /// no homography (one needs 16 inliers). Needs the `geometry` feature.
+    /// where it is roughly planar. Three passes' cost, up to nine where the prewarp is weak
+    /// (a homography needs 16 inliers). Needs the `geometry` feature.
     #[cfg(feature = "geometry")]
     pub prewarp: bool,
 }
@@ -199,56 +200,44 @@ impl<E: Elem> Matcher<E> {
         Ok(first)
     }
 
-    /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography, or where
-    /// it has none, from the pair matched under each of [`PREWARP_ZOOMS`] (the matcher,
-    /// trained on scale changes of 0.75-1.35, misses a pair at half or twice the scale);
-    /// the result with the most mutual matches, the first pass where none has more.
+    /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography; where that
+    /// leaves fewer than [`PREWARP_WEAK`] inliers (or the first pass has no homography),
+    /// also the pair matched under each of [`PREWARP_ZOOMS`] and prewarped from there (the
+    /// matcher, trained on scale changes of 0.75-1.35, misses a pair at half or twice the
+    /// scale). The pass with the most mutual matches wins, the first pass where none has
+    /// more. The inliers, not the mutual count, say when to try the zooms: a changed
+    /// refinement can give a wrong first pass just enough inliers for a homography.
     #[cfg(feature = "geometry")]
     fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Matches) -> Result<Matches, MatchError> {
-        if let Some((h, h_inv)) = alignment(&first) {
-            return Ok(self.prewarped(source, target, queries, &first, &h, &h_inv)?.unwrap_or(first));
+        let first = Fitted::new(first);
+        let mut best = self.prewarped(source, target, queries, first)?;
+        if best.inliers >= PREWARP_MIN_INLIERS.max(queries.len() / PREWARP_WEAK) {
+            return Ok(best.m);
         }
         let (cs, ct) = ([source.width() as f64 / 2.0, source.height() as f64 / 2.0], [target.width() as f64 / 2.0, target.height() as f64 / 2.0]);
-        let mut best = first;
         for k in PREWARP_ZOOMS {
             // Source pixel p sees the target at ct + k (p - cs).
             let h = [k, 0.0, ct[0] - k * cs[0], 0.0, k, ct[1] - k * cs[1], 0.0, 0.0, 1.0];
             let Some(h_inv) = invert(&h) else { continue };
-            let zoomed = self.warped_pass(source, target, queries, &best, &h, &h_inv, false)?;
-            let m = match alignment(&zoomed) {
-                Some((h, h_inv)) => self.prewarped(source, target, queries, &zoomed, &h, &h_inv)?.unwrap_or(zoomed),
-                None => zoomed,
-            };
-            if mutual_count(&m) > mutual_count(&best) {
+            let zoomed = Fitted::new(self.warped_pass(source, target, queries, &best.m, &h, &h_inv, false)?);
+            let m = self.prewarped(source, target, queries, zoomed)?;
+            if m.mutual > best.mutual {
                 best = m;
             }
         }
-        Ok(best)
+        Ok(best.m)
     }
 
-    /// The second pass of [`MatchOptions::prewarp`]: from the homography `h` of the first
-    /// pass's mutual matches ([`alignment`]), the pair matched again twice, once with the
-    /// target warped into the source's frame and once with the source warped into the
-    /// target's; the one with the most mutual matches, `None` where neither has more than
-    /// the first pass.
+    /// The second pass of [`MatchOptions::prewarp`]: from the homography of a pass's
+    /// mutual matches, the pair matched again twice, once with the target warped into the
+    /// source's frame and once with the source warped into the target's; of the three,
+    /// the one with the most mutual matches (the given pass where none has more).
     #[cfg(feature = "geometry")]
-    fn prewarped(
-        &mut self,
-        source: &DynamicImage,
-        target: &DynamicImage,
-        queries: &[[f32; 2]],
-        first: &Matches,
-        h: &[f64; 9],
-        h_inv: &[f64; 9],
-    ) -> Result<Option<Matches>, MatchError> {
-        let mut best: Option<Matches> = None;
-        for in_target in [false, true] {
-            let m = self.warped_pass(source, target, queries, first, h, h_inv, in_target)?;
-            if mutual_count(&m) > best.as_ref().map_or(mutual_count(first), mutual_count) {
-                best = Some(m);
-            }
-        }
-        Ok(best)
+    fn prewarped(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Fitted) -> Result<Fitted, MatchError> {
+        let Some((h, h_inv)) = first.h else { return Ok(first) };
+        let a = Fitted::new(self.warped_pass(source, target, queries, &first.m, &h, &h_inv, false)?);
+        let b = Fitted::new(self.warped_pass(source, target, queries, &first.m, &h, &h_inv, true)?);
+        Ok([a, b].into_iter().fold(first, |best, m| if m.mutual > best.mutual { m } else { best }))
     }
 
     /// One pass of [`prewarped`](Self::prewarped). In the source's frame: the target
@@ -505,27 +494,32 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
     Some(inv.map(|v| v / det))
 }
 
-/// How many of a pass's matches passed the mutual check: what the prewarp's passes compete on.
+/// A pass of [`MatchOptions::prewarp`]: its mutual count (what the passes compete on),
+/// and the homography (RANSAC, 3 px) of its mutual matches: the inlier count, and the
+/// homography with its inverse where it has at least [`PREWARP_MIN_INLIERS`] inliers.
 #[cfg(feature = "geometry")]
-fn mutual_count(m: &Matches) -> usize {
-    m.matches.iter().filter(|m| m.mutual == Some(true)).count()
+struct Fitted {
+    m: Matches,
+    mutual: usize,
+    inliers: usize,
+    h: Option<([f64; 9], [f64; 9])>,
 }
 
-/// The homography (RANSAC, 3 px) of a pass's mutual matches and its inverse, if it has at
-/// least [`PREWARP_MIN_INLIERS`] inliers.
 #[cfg(feature = "geometry")]
-fn alignment(m: &Matches) -> Option<([f64; 9], [f64; 9])> {
-    use crate::geometry::{find_homography, RansacOptions};
-    let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
-        m.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
-    let (h, inliers) = find_homography(&s, &t, &RansacOptions::default())?;
-    if inliers.iter().filter(|&&b| b).count() < PREWARP_MIN_INLIERS {
-        return None;
+impl Fitted {
+    fn new(m: Matches) -> Fitted {
+        use crate::geometry::{find_homography, RansacOptions};
+        let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
+            m.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
+        let mutual = s.len();
+        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions::default()) else { return Fitted { m, mutual, inliers: 0, h: None } };
+        let inliers = mask.iter().filter(|&&b| b).count();
+        let h = if inliers >= PREWARP_MIN_INLIERS { invert(&h).map(|hi| (h, hi)) } else { None };
+        Fitted { m, mutual, inliers, h }
     }
-    Some((h, invert(&h)?))
 }
 
-/// The scales [`MatchOptions::prewarp`] tries where the first pass gives no homography: the
+/// The scales [`MatchOptions::prewarp`] tries where the first pass's prewarp is weak: the
 /// target's central half at twice the scale, and the target at half the scale.
 #[cfg(feature = "geometry")]
 const PREWARP_ZOOMS: [f64; 2] = [0.5, 2.0];
@@ -533,6 +527,14 @@ const PREWARP_ZOOMS: [f64; 2] = [0.5, 2.0];
 /// The fewest RANSAC inliers whose homography [`MatchOptions::prewarp`] warps by.
 #[cfg(feature = "geometry")]
 const PREWARP_MIN_INLIERS: usize = 16;
+
+/// [`MatchOptions::prewarp`] tries [`PREWARP_ZOOMS`] where the first pass's prewarp has
+/// fewer inliers than one query in this many (5%). The shipped model's best passes on
+/// the homography set: 8-68% of the queries on the pairs it matches (homogr-LePoint1 to
+/// boat), under 1% on those it fails; a refinement fine-tuned on identity pairs gave
+/// evd-adam's wrong first pass 23 inliers, enough for a homography (session 26).
+#[cfg(feature = "geometry")]
+const PREWARP_WEAK: usize = 20;
 
 /// `img` resampled (bilinear, black outside, as the training pairs) into a `width × height`
 /// image whose pixel `p` shows `img` at `h(p)`.
