@@ -84,14 +84,14 @@ pub struct MatchOptions {
     /// the homography (RANSAC, 3 px) of the first pass's mutual matches, in both
     /// directions (the target into the source's frame, the source into the target's), and
     /// keep whichever of the three passes has the most mutual matches; where the best has
-    /// fewer inliers of the same homography fit than 5% of the queries, also the same from the pair
-    /// matched at half and at twice the scale (the target's central half zoomed, or the
-    /// target shrunk). Not the paper's:
-    /// the matcher, trained on near-centred warps, matches a pair far better once it is
-    /// roughly aligned (a guided second pass, as coarse-to-fine matchers re-match after a
-    /// global fit); the homography is only a prior, so a non-planar scene still gains
-    /// where it is roughly planar. Three passes' cost, up to nine where the prewarp is weak
-    /// (a homography needs 16 inliers). Needs the `geometry` feature.
+    /// fewer inliers of the same homography fit than 5% of the queries, also the same from
+    /// the pair matched at half and at twice the scale (the target's central half zoomed,
+    /// or the target shrunk). Not the paper's: the matcher, trained on near-centred warps,
+    /// matches a pair far better once it is roughly aligned (a guided second pass, as
+    /// coarse-to-fine matchers re-match after a global fit); the homography is only a
+    /// prior, so a non-planar scene still gains where it is roughly planar. Three passes'
+    /// cost, up to nine where the prewarp is weak (a homography needs 16 inliers). Needs
+    /// the `geometry` feature.
     #[cfg(feature = "geometry")]
     pub prewarp: bool,
 }
