@@ -56,18 +56,7 @@ fn perfect_external_predictions_score_one() {
     let root = dir.join("pairs");
     copy_pairs(&root);
     let preds = dir.join("preds");
-    std::fs::create_dir_all(&preds).unwrap();
-    for p in datasets::hpatches(&root).unwrap() {
-        let img = load_image(&p.source).unwrap();
-        let mut csv = String::from("x_source,y_source,x_target,y_target\n");
-        for y in (0..img.height()).step_by(13) {
-            for x in (0..img.width()).step_by(11) {
-                let t = geometry::apply(&p.h, [x as f64, y as f64]).unwrap();
-                csv.push_str(&format!("{x},{y},{},{}\n", t[0], t[1]));
-            }
-        }
-        std::fs::write(preds.join(format!("{}.csv", p.name)), csv).unwrap();
-    }
+    write_predictions(&root, &preds, (11, 13), |_, t| t);
     let r = eval::homography(&root, Predictor::External(&preds), &EvalOptions::default(), |_, _| {}).unwrap();
     assert_eq!(r.pairs, 2);
     for (eta, v) in &r.ma {
@@ -213,4 +202,64 @@ fn pose_loader_and_perfect_pose_predictions() {
     let e = datasets::superglue_pairs(&root).unwrap_err().to_string();
     assert!(e.contains("pairs.txt") && e.contains("38 tokens"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn ransac_runs_are_each_seed_run_alone_and_the_aucs_their_mean() {
+    let dir = std::env::temp_dir().join(format!("sam-eval-runs-{}", std::process::id()));
+    let root = dir.join("pairs");
+    copy_pairs(&root);
+    let preds = dir.join("preds");
+    // Matches with a few pixels of deterministic noise and a third of them wrong, so that
+    // the RANSAC seed moves the fitted homography.
+    write_predictions(&root, &preds, (19, 17), |i, t| {
+        let n = [((i * 37) % 7) as f64 - 3.0, ((i * 53) % 5) as f64 - 2.0];
+        if i % 3 == 0 { [t[0] + 40.0 + n[1] * 9.0, t[1] - 25.0 + n[0] * 7.0] } else { [t[0] + n[0], t[1] + n[1]] }
+    });
+    let with = |seed, runs| {
+        let mut o = EvalOptions { ransac_runs: runs, ..Default::default() };
+        o.ransac.seed = seed;
+        eval::homography(&root, Predictor::External(&preds), &o, |_, _| {}).unwrap()
+    };
+    let all = with(5, 3);
+    assert_eq!(all.auc_runs.len(), 3);
+    for run in 0..3 {
+        let one = with(5 + run as u64, 1);
+        assert_eq!(one.auc_runs.len(), 1);
+        assert_eq!(all.auc_runs[run], one.auc, "run {run}");
+        for (a, b) in all.per_pair.iter().zip(&one.per_pair) {
+            assert_eq!(a.errors.len(), 3);
+            assert_eq!(a.errors[run].to_bits(), b.error.to_bits(), "{} run {run}", a.name);
+            assert_eq!(a.ma, b.ma);
+        }
+    }
+    for (t, v) in &all.auc {
+        let mean = all.auc_runs.iter().map(|a| a[t]).sum::<f64>() / 3.0;
+        assert!((v - mean).abs() < 1e-15, "AUC@{t} {v} against {mean}");
+    }
+    assert_eq!(all.per_pair[0].error.to_bits(), all.per_pair[0].errors[0].to_bits());
+    let j = all.to_json();
+    assert_eq!(j["auc_runs"].as_array().unwrap().len(), 3);
+    assert_eq!(j["per_pair"][0]["errors"].as_array().unwrap().len(), 3);
+    eprintln!("corner errors by run: {:?}", all.per_pair.iter().map(|p| p.errors.clone()).collect::<Vec<_>>());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// One `<pair>.csv` per pair of `root` in `preds`: the source grid at `step` (x, y) and
+/// each point's true correspondent moved by `moved(index, truth)` (index from 1).
+fn write_predictions(root: &std::path::Path, preds: &std::path::Path, step: (u32, u32), moved: impl Fn(u64, [f64; 2]) -> [f64; 2]) {
+    std::fs::create_dir_all(preds).unwrap();
+    for p in datasets::hpatches(root).unwrap() {
+        let img = load_image(&p.source).unwrap();
+        let mut csv = String::from("x_source,y_source,x_target,y_target\n");
+        let mut i = 0u64;
+        for y in (0..img.height()).step_by(step.1 as usize) {
+            for x in (0..img.width()).step_by(step.0 as usize) {
+                i += 1;
+                let t = moved(i, geometry::apply(&p.h, [x as f64, y as f64]).unwrap());
+                csv.push_str(&format!("{x},{y},{},{}\n", t[0], t[1]));
+            }
+        }
+        std::fs::write(preds.join(format!("{}.csv", p.name)), csv).unwrap();
+    }
 }

@@ -147,6 +147,10 @@ struct EvalArgs {
     /// so compare matchers over several.
     #[arg(long, default_value_t = 0)]
     ransac_seed: u64,
+    /// RANSAC runs per pair (seeds --ransac-seed, +1, ...) on the same matches, the AUCs
+    /// their mean (each run's too, in the table and the JSON's `auc_runs`).
+    #[arg(long, default_value_t = 1)]
+    ransac_runs: u64,
     /// With the mutual check: leave a query none of whose candidates matches back at its
     /// best-ranked candidate, instead of the one most of its mutual neighbours agree with.
     #[arg(long)]
@@ -599,6 +603,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     }
     let mut opts = EvalOptions { stride: a.stride, ..Default::default() };
     opts.ransac.seed = a.ransac_seed;
+    opts.ransac_runs = a.ransac_runs;
     // Drawn on a terminal only (indicatif hides it otherwise).
     let bar = indicatif::ProgressBar::new(0).with_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} pairs {elapsed}").unwrap_or(indicatif::ProgressStyle::default_bar()),

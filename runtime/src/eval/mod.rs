@@ -43,11 +43,16 @@ pub struct EvalOptions {
     pub textureless_width: usize,
     pub textureless_threshold: f64,
     pub ransac: RansacOptions,
+    /// RANSAC runs per pair, seeds `ransac.seed`, `ransac.seed + 1`, ...: with a few pairs
+    /// the AUCs swing with the seed more than between close matchers (a corner error of
+    /// 0.45-1.37 px on graf over five seeds, the same matches), so the AUCs are the mean
+    /// over the runs. The matches are computed once.
+    pub ransac_runs: u64,
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { stride: 8, short_side: 480, textureless_width: 3, textureless_threshold: 4.0, ransac: RansacOptions::default() }
+        EvalOptions { stride: 8, short_side: 480, textureless_width: 3, textureless_threshold: 4.0, ransac: RansacOptions::default(), ransac_runs: 1 }
     }
 }
 
@@ -70,6 +75,9 @@ pub struct PairResult {
     /// (homography, px) or max(rotation, translation) error (pose, degrees); infinite on
     /// failure, NaN where the study has none.
     pub error: f64,
+    /// [`error`](Self::error) under each RANSAC run of [`EvalOptions::ransac_runs`] (the
+    /// first is `error`).
+    pub errors: Vec<f64>,
     pub matches_used: usize,
 }
 
@@ -78,7 +86,10 @@ pub struct Report {
     pub pairs: usize,
     pub ma: BTreeMap<String, f64>,
     pub ma_text: BTreeMap<String, f64>,
+    /// The mean over the RANSAC runs of each run's AUC.
     pub auc: BTreeMap<String, f64>,
+    /// Each RANSAC run's AUCs.
+    pub auc_runs: Vec<BTreeMap<String, f64>>,
     pub per_pair: Vec<PairResult>,
 }
 
@@ -193,13 +204,17 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
             dst_orig.push(*p);
         }
     }
-    let corner = if homography {
+    let corners: Vec<f64> = if homography {
         // Ground truth at the evaluation resolution: H' = S2⁻¹ H S1, through `truth`.
         let hs = |p: [f64; 2]| truth([p[0] * s1.0, p[1] * s1.1]).map(to_eval2);
-        let est = find_homography(&src_pts, &dst_pts, &o.ransac).map(|(h, _)| h);
-        geometry::corner_error_fn(est.as_ref(), &hs, w1, h1)
+        seeds(o)
+            .map(|seed| {
+                let est = find_homography(&src_pts, &dst_pts, &RansacOptions { seed, ..o.ransac }).map(|(h, _)| h);
+                geometry::corner_error_fn(est.as_ref(), &hs, w1, h1)
+            })
+            .collect()
     } else {
-        f64::NAN
+        vec![f64::NAN]
     };
     let mut r = PairResult {
         name: name.to_string(),
@@ -208,7 +223,8 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
         textured: errors_text.iter().flatten().count(),
         ma: BTreeMap::new(),
         ma_text: BTreeMap::new(),
-        error: corner,
+        error: corners[0],
+        errors: corners,
         matches_used: src_pts.len(),
     };
     for eta in MA_ETAS {
@@ -222,15 +238,26 @@ fn evaluate_pair(name: &str, src: &DynamicImage, tgt: &DynamicImage, truth: Trut
     Ok((r, src_orig, dst_orig))
 }
 
+/// The seeds of [`EvalOptions::ransac_runs`] (at least one run).
+fn seeds(o: &EvalOptions) -> impl Iterator<Item = u64> {
+    let first = o.ransac.seed;
+    (0..o.ransac_runs.max(1)).map(move |i| first.wrapping_add(i))
+}
+
 fn summarise(per: Vec<PairResult>, auc_thresholds: &[f64]) -> Report {
-    let mut r = Report { pairs: per.len(), ma: BTreeMap::new(), ma_text: BTreeMap::new(), auc: BTreeMap::new(), per_pair: vec![] };
+    let mut r = Report { pairs: per.len(), ma: BTreeMap::new(), ma_text: BTreeMap::new(), auc: BTreeMap::new(), auc_runs: vec![], per_pair: vec![] };
     for eta in MA_ETAS {
         r.ma.insert(key(eta), mean_over_pairs(&per, |x| x.ma.get(&key(eta)).copied()));
         r.ma_text.insert(key(eta), mean_over_pairs(&per, |x| x.ma_text.get(&key(eta)).copied()));
     }
-    let errs: Vec<f64> = per.iter().map(|x| x.error).collect();
+    let runs = per.iter().map(|x| x.errors.len()).min().unwrap_or(1);
+    for run in 0..runs {
+        let errs: Vec<f64> = per.iter().map(|x| x.errors[run]).collect();
+        r.auc_runs.push(auc_thresholds.iter().map(|&t| (key(t), auc(&errs, t))).collect());
+    }
     for &t in auc_thresholds {
-        r.auc.insert(key(t), auc(&errs, t));
+        let v: Vec<f64> = r.auc_runs.iter().map(|a| a[&key(t)]).collect();
+        r.auc.insert(key(t), if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 });
     }
     r.per_pair = per;
     r
@@ -313,13 +340,16 @@ pub fn pose(root: &Path, mut predictor: Predictor, o: &EvalOptions, mut progress
             ((z1 - x1[2]).abs() / z1 < 0.2).then_some(u)
         };
         let (mut r, x0, x1) = evaluate_pair(&p.name, &src, &tgt, &truth, Queries::Grid, false, &mut predictor, o)?;
-        r.error = match geometry::estimate_pose(&x0, &x1, &p.k0, &p.k1, 0.5, o.ransac.seed) {
-            Some((est, _)) => {
-                let (er, et) = geometry::pose_error(&gt, &est);
-                er.max(et)
-            }
-            None => f64::INFINITY,
-        };
+        r.errors = seeds(o)
+            .map(|seed| match geometry::estimate_pose(&x0, &x1, &p.k0, &p.k1, 0.5, seed) {
+                Some((est, _)) => {
+                    let (er, et) = geometry::pose_error(&gt, &est);
+                    er.max(et)
+                }
+                None => f64::INFINITY,
+            })
+            .collect();
+        r.error = r.errors[0];
         per.push(r);
     }
     progress(pairs.len(), pairs.len());
@@ -341,9 +371,16 @@ impl Report {
             return s;
         }
         s.push_str(&format!(
-            "AUC       {}\n",
-            aucs_sorted.iter().map(|t| format!("@{t}: {:.3}  ", self.auc[t])).collect::<String>()
+            "AUC       {}{}\n",
+            aucs_sorted.iter().map(|t| format!("@{t}: {:.3}  ", self.auc[t])).collect::<String>(),
+            if self.auc_runs.len() > 1 { format!("(mean of {} RANSAC runs)", self.auc_runs.len()) } else { String::new() }
         ));
+        if self.auc_runs.len() > 1 {
+            for t in &aucs_sorted {
+                let v: Vec<String> = self.auc_runs.iter().map(|a| format!("{:.3}", a[t])).collect();
+                s.push_str(&format!("  AUC@{t} by run: {}\n", v.join(" ")));
+            }
+        }
         s
     }
 
@@ -355,6 +392,7 @@ impl Report {
             "ma": self.ma,
             "ma_text": self.ma_text,
             "auc": self.auc,
+            "auc_runs": self.auc_runs,
             "per_pair": self.per_pair.iter().map(|p| serde_json::json!({
                 "name": p.name,
                 "queries": p.queries,
@@ -363,6 +401,7 @@ impl Report {
                 "ma": p.ma,
                 "ma_text": p.ma_text,
                 "error": num(p.error),
+                "errors": p.errors.iter().map(|&e| num(e)).collect::<Vec<_>>(),
                 "matches_used": p.matches_used,
             })).collect::<Vec<_>>(),
         })
