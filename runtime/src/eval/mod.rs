@@ -250,14 +250,14 @@ fn summarise(per: Vec<PairResult>, auc_thresholds: &[f64]) -> Report {
         r.ma.insert(key(eta), mean_over_pairs(&per, |x| x.ma.get(&key(eta)).copied()));
         r.ma_text.insert(key(eta), mean_over_pairs(&per, |x| x.ma_text.get(&key(eta)).copied()));
     }
+    // Every pair has one error per run (at least one).
     let runs = per.iter().map(|x| x.errors.len()).min().unwrap_or(1);
     for run in 0..runs {
         let errs: Vec<f64> = per.iter().map(|x| x.errors[run]).collect();
         r.auc_runs.push(auc_thresholds.iter().map(|&t| (key(t), auc(&errs, t))).collect());
     }
     for &t in auc_thresholds {
-        let v: Vec<f64> = r.auc_runs.iter().map(|a| a[&key(t)]).collect();
-        r.auc.insert(key(t), if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 });
+        r.auc.insert(key(t), r.auc_runs.iter().map(|a| a[&key(t)]).sum::<f64>() / runs as f64);
     }
     r.per_pair = per;
     r
