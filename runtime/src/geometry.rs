@@ -32,15 +32,21 @@ pub struct RansacOptions {
     pub confidence: f64,
     pub max_iters: u32,
     pub seed: u64,
+    /// Levenberg–Marquardt iterations on the inliers' reprojection error after the DLT
+    /// refit, as OpenCV's `findHomography` runs (10); 0 keeps the DLT's algebraic fit.
+    pub lm_iters: u32,
 }
 
 impl Default for RansacOptions {
     fn default() -> Self {
-        RansacOptions { threshold: 3.0, confidence: 0.995, max_iters: 2000, seed: 0 }
+        RansacOptions { threshold: 3.0, confidence: 0.995, max_iters: 2000, seed: 0, lm_iters: 10 }
     }
 }
 
-/// A homography from matches (source → target) by RANSAC, refitted by DLT on the inliers.
+/// A homography from matches (source → target) by RANSAC, refitted by DLT on the inliers
+/// and then, as OpenCV does, by [`RansacOptions::lm_iters`] Levenberg–Marquardt steps
+/// on their reprojection error (the DLT's algebraic error weighs points by their depth
+/// under a strong perspective).
 /// Returns the homography and the inlier mask, or `None` with fewer than 4 matches or no
 /// consensus.
 pub fn find_homography(src: &[[f64; 2]], dst: &[[f64; 2]], o: &RansacOptions) -> Option<(Homography, Vec<bool>)> {
@@ -67,8 +73,148 @@ pub fn find_homography(src: &[[f64; 2]], dst: &[[f64; 2]], o: &RansacOptions) ->
     let (x1, x2): (Vec<Vec2F64>, Vec<Vec2F64>) =
         samples.iter().zip(&res.inliers).filter(|(_, &i)| i).map(|(s, _)| (s.x1, s.x2)).unzip();
     let h = if x1.len() >= 4 { homography_dlt(&x1, &x2).map(|m| to_rows(&m)).unwrap_or(to_rows(&model)) } else { to_rows(&model) };
+    let h = if x1.len() > 4 && o.lm_iters > 0 {
+        let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) = x1.iter().zip(&x2).map(|(a, b)| ([a.x, a.y], [b.x, b.y])).unzip();
+        refine_homography(&h, &s, &t, o.lm_iters)
+    } else {
+        h
+    };
     let inliers = src.iter().zip(dst).map(|(a, b)| apply(&h, *a).is_some_and(|p| dist(p, *b) < o.threshold)).collect();
     Some((h, inliers))
+}
+
+/// Residuals `h(src) - dst` (x, y per match) and, with `jac`, their Jacobian in the
+/// first eight entries of `h` (`h[8]` = 1).
+fn transfer(h: &[f64; 8], src: &[[f64; 2]], dst: &[[f64; 2]], r: &mut Vec<f64>, jac: Option<&mut Vec<[f64; 8]>>) {
+    r.clear();
+    let mut j = jac;
+    if let Some(j) = j.as_deref_mut() {
+        j.clear();
+    }
+    for (m, d) in src.iter().zip(dst) {
+        let w = h[6] * m[0] + h[7] * m[1] + 1.0;
+        let w = if w.abs() > f64::EPSILON { 1.0 / w } else { 0.0 };
+        let (x, y) = ((h[0] * m[0] + h[1] * m[1] + h[2]) * w, (h[3] * m[0] + h[4] * m[1] + h[5]) * w);
+        r.extend([x - d[0], y - d[1]]);
+        if let Some(j) = j.as_deref_mut() {
+            let (a, b) = (m[0] * w, m[1] * w);
+            j.push([a, b, w, 0.0, 0.0, 0.0, -a * x, -b * x]);
+            j.push([0.0, 0.0, 0.0, a, b, w, -a * y, -b * y]);
+        }
+    }
+}
+
+/// `JᵀJ` and `Jᵀr`.
+fn normal_equations(jac: &[[f64; 8]], r: &[f64]) -> ([[f64; 8]; 8], [f64; 8]) {
+    let (mut a, mut v) = ([[0.0; 8]; 8], [0.0; 8]);
+    for (row, &e) in jac.iter().zip(r) {
+        for i in 0..8 {
+            v[i] += row[i] * e;
+            for k in i..8 {
+                a[i][k] += row[i] * row[k];
+            }
+        }
+    }
+    for i in 0..8 {
+        for k in 0..i {
+            a[i][k] = a[k][i];
+        }
+    }
+    (a, v)
+}
+
+/// `a x = b` by Gaussian elimination with partial pivoting; `None` where `a` is singular.
+fn solve8(mut a: [[f64; 8]; 8], mut b: [f64; 8]) -> Option<[f64; 8]> {
+    let scale = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    for c in 0..8 {
+        let p = (c..8).max_by(|&i, &k| a[i][c].abs().total_cmp(&a[k][c].abs()))?;
+        if !(a[p][c].abs() > scale * 1e-300) || !a[p][c].is_finite() {
+            return None;
+        }
+        a.swap(c, p);
+        b.swap(c, p);
+        for i in c + 1..8 {
+            let f = a[i][c] / a[c][c];
+            for k in c..8 {
+                a[i][k] -= f * a[c][k];
+            }
+            b[i] -= f * b[c];
+        }
+    }
+    let mut x = [0.0; 8];
+    for c in (0..8).rev() {
+        let s: f64 = (c + 1..8).map(|k| a[c][k] * x[k]).sum();
+        x[c] = (b[c] - s) / a[c][c];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// `h` refined by Levenberg–Marquardt on the matches' squared reprojection error, with the
+/// step control of OpenCV's `LMSolver` (after M. Balda's LMSolve: the damping scaled by
+/// the first `JᵀJ`'s diagonal, halved when the gain ratio is above 3/4, raised when below
+/// 1/4, a step kept only where it lowers the error), for at most `iters` iterations.
+pub fn refine_homography(h: &Homography, src: &[[f64; 2]], dst: &[[f64; 2]], iters: u32) -> Homography {
+    if h[8].abs() < 1e-12 || !h.iter().all(|v| v.is_finite()) {
+        return *h;
+    }
+    let mut x = [0.0; 8];
+    for (x, v) in x.iter_mut().zip(h) {
+        *x = v / h[8];
+    }
+    let (mut r, mut rd, mut jac) = (Vec::new(), Vec::new(), Vec::new());
+    transfer(&x, src, dst, &mut r, Some(&mut jac));
+    let mut cost = r.iter().map(|e| e * e).sum::<f64>();
+    let (mut a, mut v) = normal_equations(&jac, &r);
+    let diag: [f64; 8] = std::array::from_fn(|i| a[i][i]);
+    let (mut lambda, mut lc) = (1.0f64, 0.75f64);
+    for _ in 0..iters {
+        let mut ap = a;
+        for i in 0..8 {
+            ap[i][i] += lambda * diag[i];
+        }
+        let Some(d) = solve8(ap, v) else { break };
+        let xd: [f64; 8] = std::array::from_fn(|i| x[i] - d[i]);
+        transfer(&xd, src, dst, &mut rd, None);
+        let cost_d = rd.iter().map(|e| e * e).sum::<f64>();
+        // Predicted decrease d·(2v - A d).
+        let ds: f64 = (0..8).map(|i| d[i] * (2.0 * v[i] - (0..8).map(|k| a[i][k] * d[k]).sum::<f64>())).sum();
+        let gain = (cost - cost_d) / if ds.abs() > f64::EPSILON { ds } else { 1.0 };
+        if gain > 0.75 {
+            lambda *= 0.5;
+            if lambda < lc {
+                lambda = 0.0;
+            }
+        } else if gain < 0.25 {
+            let t: f64 = d.iter().zip(&v).map(|(a, b)| a * b).sum();
+            let mut nu = ((cost_d - cost) / if t.abs() > f64::EPSILON { t } else { 1.0 } + 2.0).clamp(2.0, 10.0);
+            if lambda == 0.0 {
+                // Restart the damping at the scale of (JᵀJ)⁻¹'s largest diagonal entry.
+                let mut maxval = f64::EPSILON;
+                for i in 0..8 {
+                    let mut e = [0.0; 8];
+                    e[i] = 1.0;
+                    if let Some(col) = solve8(a, e) {
+                        maxval = maxval.max(col[i].abs());
+                    }
+                }
+                lambda = 1.0 / maxval;
+                lc = lambda;
+                nu *= 0.5;
+            }
+            lambda *= nu;
+        }
+        if cost_d < cost {
+            cost = cost_d;
+            x = xd;
+            transfer(&x, src, dst, &mut r, Some(&mut jac));
+            (a, v) = normal_equations(&jac, &r);
+        }
+        let small = |s: &[f64]| s.iter().fold(0.0f64, |m, e| m.max(e.abs())) < f32::EPSILON as f64;
+        if small(&d) || small(&r) {
+            break;
+        }
+    }
+    [x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], 1.0]
 }
 
 pub fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -262,6 +408,68 @@ mod tests {
         assert!(er < 0.5 && et < 2.0, "rotation error {er}, translation error {et}");
         assert!(estimate_pose(&x0[..4], &x1[..4], &k, &k, 0.5, 0).is_none());
         assert_eq!(pose_error(&gt, &gt), (0.0, 0.0));
+    }
+
+    /// evd-adam's ground truth (`../shared/data/homography`), a strong perspective.
+    const STEEP: Homography = [-0.475719, 0.28239, -808.118, -0.0337691, -2.62434, -12.0121, 0.000234167, 8.96558e-05, -2.96958];
+
+    fn cost(h: &Homography, src: &[[f64; 2]], dst: &[[f64; 2]]) -> f64 {
+        src.iter().zip(dst).map(|(&s, &d)| apply(h, s).map_or(f64::INFINITY, |p| dist(p, d).powi(2))).sum()
+    }
+
+    fn steep_matches(n: usize, noise: f64, rng: &mut SplitMix) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
+        let src: Vec<[f64; 2]> = (0..n).map(|_| [rng.uniform() * 600.0, rng.uniform() * 450.0]).collect();
+        let dst = src.iter().map(|&p| apply(&STEEP, p).unwrap()).map(|p| [p[0] + rng.normal() * noise, p[1] + rng.normal() * noise]).collect();
+        (src, dst)
+    }
+
+    /// The refinement ends where no parameter's central difference of the reprojection
+    /// error lowers it: its directional slopes a thousandth of the DLT fit's or less.
+    #[test]
+    fn refinement_reaches_a_minimum_of_the_reprojection_error() {
+        let mut rng = SplitMix::new(7);
+        let (src, dst) = steep_matches(400, 1.0, &mut rng);
+        let dlt = find_homography(&src, &dst, &RansacOptions { lm_iters: 0, threshold: 1e9, ..Default::default() }).unwrap().0;
+        let dlt: Homography = std::array::from_fn(|i| dlt[i] / dlt[8]);
+        let h = refine_homography(&dlt, &src, &dst, 10);
+        let slope = |h: &Homography| -> f64 {
+            (0..8)
+                .map(|i| {
+                    let step = 1e-6 * h[i].abs().max(1e-9);
+                    let (mut a, mut b) = (*h, *h);
+                    a[i] += step;
+                    b[i] -= step;
+                    ((cost(&a, &src, &dst) - cost(&b, &src, &dst)) / 2.0).abs()
+                })
+                .sum()
+        };
+        let (c0, c1) = (cost(&dlt, &src, &dst), cost(&h, &src, &dst));
+        assert!(c1 < c0, "reprojection error {c1} after, {c0} before");
+        let (s0, s1) = (slope(&dlt), slope(&h));
+        eprintln!("reprojection error {c0:.3} -> {c1:.3}, slopes {s0:.3e} -> {s1:.3e}");
+        assert!(s1 <= 1e-3 * s0, "slope {s1} after, {s0} before");
+    }
+
+    /// OpenCV's `findHomography` (4.5.5, `scripts/opencv-homography-fixture.py`) refits its
+    /// RANSAC inliers by a DLT and 10 Levenberg-Marquardt steps; the same refit of the same
+    /// inliers here lands on its homography (1e-7 px at the corners), which the DLT alone
+    /// misses by 6e-3 px.
+    #[test]
+    fn the_refit_of_opencvs_inliers_is_opencvs_homography() {
+        let text = include_str!("../testdata/opencv-find-homography.csv");
+        let mut lines = text.lines().filter(|l| !l.starts_with('#'));
+        let row = |l: &str| l.split(',').filter_map(|v| v.parse::<f64>().ok()).collect::<Vec<f64>>();
+        let cv: Homography = row(lines.next().unwrap()).try_into().unwrap();
+        let (src, dst): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
+            lines.map(row).filter(|r| r[4] == 1.0).map(|r| ([r[0], r[1]], [r[2], r[3]])).unzip();
+        assert_eq!(src.len(), 278);
+        let all = RansacOptions { threshold: 1e9, lm_iters: 0, ..Default::default() };
+        let (dlt, inl) = find_homography(&src, &dst, &all).unwrap();
+        assert!(inl.iter().all(|&i| i));
+        let (lm, _) = find_homography(&src, &dst, &RansacOptions { lm_iters: 10, ..all }).unwrap();
+        let (e_dlt, e_lm) = (corner_error(Some(&dlt), &cv, 600, 450), corner_error(Some(&lm), &cv, 600, 450));
+        eprintln!("corners from OpenCV's: DLT {e_dlt:.2e} px, DLT + LM {e_lm:.2e} px");
+        assert!(e_lm < 1e-5 && e_dlt > 1e-3, "DLT {e_dlt} px, DLT + LM {e_lm} px");
     }
 
     #[test]

@@ -151,6 +151,11 @@ struct EvalArgs {
     /// their mean (each run's too, in the table and the JSON's `auc_runs`).
     #[arg(long, default_value_t = 1)]
     ransac_runs: u64,
+    /// Levenberg-Marquardt iterations refining each homography (not the pose) on its inliers.
+    /// reprojection error, as OpenCV's findHomography (10); 0 keeps the DLT refit alone
+    /// (the evaluation before session 27).
+    #[arg(long, default_value_t = 10)]
+    lm_iters: u32,
     /// With the mutual check: leave a query none of whose candidates matches back at its
     /// best-ranked candidate, instead of the one most of its mutual neighbours agree with.
     #[arg(long)]
@@ -604,6 +609,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let mut opts = EvalOptions { stride: a.stride, ..Default::default() };
     opts.ransac.seed = a.ransac_seed;
     opts.ransac_runs = a.ransac_runs;
+    opts.ransac.lm_iters = a.lm_iters;
     // Drawn on a terminal only (indicatif hides it otherwise).
     let bar = indicatif::ProgressBar::new(0).with_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} pairs {elapsed}").unwrap_or(indicatif::ProgressStyle::default_bar()),

@@ -8,7 +8,8 @@
 //! the target. MA(η) per pair, averaged over pairs; MA_text over queries on textured
 //! pixels (Middlebury test, width 3, threshold 4, on the grey source at the evaluation
 //! resolution). Homography from the mutual matches (all matches for external
-//! predictions) by RANSAC at 3 px; mean corner error; AUC@3/5/10.
+//! predictions) by RANSAC at 3 px, refitted on the inliers by DLT and 10 Levenberg-Marquardt
+//! steps (OpenCV's `findHomography`); mean corner error; AUC@3/5/10.
 
 pub mod datasets;
 pub use crate::geometry;

@@ -497,6 +497,8 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
 /// A pass of [`MatchOptions::prewarp`]: its mutual count (what the passes compete on),
 /// and the homography (RANSAC, 3 px) of its mutual matches: the inlier count, and the
 /// homography with its inverse where it has at least [`PREWARP_MIN_INLIERS`] inliers.
+/// The DLT's fit, without the evaluation's Levenberg–Marquardt steps: the gate's
+/// thresholds were chosen with it (session 26).
 #[cfg(feature = "geometry")]
 struct Fitted {
     m: Matches,
@@ -512,7 +514,7 @@ impl Fitted {
         let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
             m.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
         let mutual = s.len();
-        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions::default()) else { return Fitted { m, mutual, inliers: 0, h: None } };
+        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions { lm_iters: 0, ..Default::default() }) else { return Fitted { m, mutual, inliers: 0, h: None } };
         let inliers = mask.iter().filter(|&&b| b).count();
         let h = if inliers >= PREWARP_MIN_INLIERS { invert(&h).map(|hi| (h, hi)) } else { None };
         Fitted { m, mutual, inliers, h }
