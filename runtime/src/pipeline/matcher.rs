@@ -211,7 +211,7 @@ impl<E: Elem> Matcher<E> {
     fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Matches) -> Result<Matches, MatchError> {
         let first = Fitted::new(first);
         let mut best = self.prewarped(source, target, queries, first)?;
-        if best.inliers >= PREWARP_MIN_INLIERS.max(queries.len() / PREWARP_WEAK) {
+        if !best.weak(queries.len()) {
             return Ok(best.m);
         }
         let (cs, ct) = ([source.width() as f64 / 2.0, source.height() as f64 / 2.0], [target.width() as f64 / 2.0, target.height() as f64 / 2.0]);
@@ -519,6 +519,12 @@ impl Fitted {
         let h = if inliers >= PREWARP_MIN_INLIERS { invert(&h).map(|hi| (h, hi)) } else { None };
         Fitted { m, mutual, inliers, h }
     }
+
+    /// Whether the prewarp tries [`PREWARP_ZOOMS`] after this pass: fewer inliers than
+    /// max([`PREWARP_MIN_INLIERS`], one query in [`PREWARP_WEAK`]).
+    fn weak(&self, queries: usize) -> bool {
+        self.inliers < PREWARP_MIN_INLIERS.max(queries / PREWARP_WEAK)
+    }
 }
 
 /// The scales [`MatchOptions::prewarp`] tries where the first pass's prewarp is weak: the
@@ -586,6 +592,47 @@ fn to_original(q: [f32; 2], p: &Prepared) -> [f32; 2] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `n` queries on a 40-wide grid, of which `right` (every `n / right`-th, spread over
+    /// the rows) are mutual and on a homography (a shift), then `scattered` mutual and
+    /// scattered, the rest not mutual.
+    #[cfg(feature = "geometry")]
+    fn pass(n: usize, right: usize, scattered: usize) -> Fitted {
+        let on = |i: usize| i % (n / right) == 0 && i / (n / right) < right;
+        let mut others = 0;
+        let matches = (0..n)
+            .map(|i| {
+                let q = [(i % 40) as f32 * 16.0, (i / 40) as f32 * 16.0];
+                let mutual = on(i) || {
+                    others += 1;
+                    others <= scattered
+                };
+                // Scattered: each moved by its own 100-400 px (a multiplicative hash), never
+                // within the RANSAC's 3 px of the shift.
+                let h = (i as u32).wrapping_mul(2_654_435_761);
+                let t = if on(i) { [q[0] + 7.0, q[1] - 3.0] } else { [q[0] + 100.0 + (h % 300) as f32, q[1] + 100.0 + ((h >> 10) % 300) as f32] };
+                Match { source: q, target: t, coarse: t, score: 0.0, mutual: Some(mutual) }
+            })
+            .collect();
+        Fitted::new(Matches { matches, source_size: [640, 480], target_size: [640, 480] })
+    }
+
+    /// The zoom hypotheses' trigger (session 26's G3): a pass with a homography of 40
+    /// inliers among 1000 queries (100 mutual) is weak (under 5%), so is one of 12 among
+    /// 100 (under the 16 a warp needs); 60 among 1000 is not.
+    #[cfg(feature = "geometry")]
+    #[test]
+    fn the_zooms_run_where_the_best_pass_has_too_few_inliers() {
+        let f = pass(1000, 40, 60);
+        assert_eq!((f.mutual, f.inliers), (100, 40));
+        assert!(f.h.is_some() && f.weak(1000), "40 inliers, a homography, still weak");
+        let f = pass(1000, 60, 60);
+        assert_eq!(f.inliers, 60);
+        assert!(!f.weak(1000));
+        let f = pass(100, 12, 0);
+        assert!(f.h.is_none() && f.weak(100), "12 inliers: no homography");
+        assert!(!pass(100, 20, 0).weak(100), "20 of 100: at least 16 and 5%");
+    }
 
     fn cand(x: f32, y: f32) -> Candidate {
         Candidate { refined: [x, y], ..Candidate::default() }
