@@ -85,10 +85,9 @@ pub fn find_homography(src: &[[f64; 2]], dst: &[[f64; 2]], o: &RansacOptions) ->
 
 /// Residuals `h(src) - dst` (x, y per match) and, with `jac`, their Jacobian in the
 /// first eight entries of `h` (`h[8]` = 1).
-fn transfer(h: &[f64; 8], src: &[[f64; 2]], dst: &[[f64; 2]], r: &mut Vec<f64>, jac: Option<&mut Vec<[f64; 8]>>) {
+fn transfer(h: &[f64; 8], src: &[[f64; 2]], dst: &[[f64; 2]], r: &mut Vec<f64>, mut jac: Option<&mut Vec<[f64; 8]>>) {
     r.clear();
-    let mut j = jac;
-    if let Some(j) = j.as_deref_mut() {
+    if let Some(j) = jac.as_deref_mut() {
         j.clear();
     }
     for (m, d) in src.iter().zip(dst) {
@@ -96,7 +95,7 @@ fn transfer(h: &[f64; 8], src: &[[f64; 2]], dst: &[[f64; 2]], r: &mut Vec<f64>, 
         let w = if w.abs() > f64::EPSILON { 1.0 / w } else { 0.0 };
         let (x, y) = ((h[0] * m[0] + h[1] * m[1] + h[2]) * w, (h[3] * m[0] + h[4] * m[1] + h[5]) * w);
         r.extend([x - d[0], y - d[1]]);
-        if let Some(j) = j.as_deref_mut() {
+        if let Some(j) = jac.as_deref_mut() {
             let (a, b) = (m[0] * w, m[1] * w);
             j.push([a, b, w, 0.0, 0.0, 0.0, -a * x, -b * x]);
             j.push([0.0, 0.0, 0.0, a, b, w, -a * y, -b * y]);
