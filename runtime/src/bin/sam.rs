@@ -151,9 +151,9 @@ struct EvalArgs {
     /// their mean (each run's too, in the table and the JSON's `auc_runs`).
     #[arg(long, default_value_t = 1)]
     ransac_runs: u64,
-    /// Levenberg-Marquardt iterations refining each homography (not the pose) on its inliers.
-    /// reprojection error, as OpenCV's findHomography (10); 0 keeps the DLT refit alone
-    /// (the evaluation before session 27).
+    /// Levenberg-Marquardt iterations refining each homography (not the pose) on its
+    /// inliers' reprojection error, as OpenCV's findHomography (10); 0 keeps the DLT refit
+    /// alone (the evaluation before session 27).
     #[arg(long, default_value_t = 10)]
     lm_iters: u32,
     /// With the mutual check: leave a query none of whose candidates matches back at its
