@@ -202,7 +202,9 @@ pub enum WindowArgmax {
     /// the target pixel's): the cosine times the smaller norm. The query's own feature
     /// wins over any pixel merely larger along it (an image matched with itself refines to
     /// the query's pixel), and a weak pixel pointing its way still ranks below a strong
-    /// one. The logit that ranks candidates stays the dot.
+    /// one. The logit that ranks candidates is that score times the query's norm,
+    /// `dot · min(1, |q| / |t|)` (the dot's scale; the query's own pixel scores `|q|²`,
+    /// the most any pixel can).
     MaxNorm,
 }
 

@@ -51,7 +51,7 @@ fn main() {
         let mut hits = [0usize; 4];
         let (mut bx, mut by) = (0.0, 0.0);
         for (qc, gc) in q.chunks(256).zip(gt.chunks(256).zip(coarse.chunks(256))) {
-            let (_, _, refined) = r.refine(&fs, &ft, qc, gc.1, spec.refinement.window).unwrap();
+            let (_, _, refined, _) = r.refine(&fs, &ft, qc, gc.1, spec.refinement.window).unwrap();
             for (p, g) in refined.iter().zip(gc.0) {
                 let (dx, dy) = (p[0] as f64 - g[0], p[1] as f64 - g[1]);
                 let e = (dx * dx + dy * dy).sqrt();

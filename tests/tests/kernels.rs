@@ -152,8 +152,11 @@ fn window_dots_edge_shapes_on_every_isa() {
 /// larger and off its direction, (2, 2, 0) (dot 2, 2 / 2.83 = 0.71), one weaker along it,
 /// (0.5, 0, 0) (dot 0.5, 0.5 / 1: a plain cosine would tie it with the centre, and take it,
 /// first in raster order), a zero pixel and (0.25, 0.25, 0.25) elsewhere. The dot's argmax
-/// takes the larger pixel, the max-norm's the identical one, its score still the dot (1);
-/// every ISA, and the inverse norms against f64.
+/// takes the larger pixel, the max-norm's the identical one (score 1). A shorter query,
+/// (0.8, 0, 0): the dot's argmax the larger pixel again (dot 1.6), the max-norm's the
+/// centre (0.8 / max(0.8, 1) = 0.8 against 1.6 / 2.83 = 0.57 and 0.4 / 0.8 = 0.5), its
+/// logit on the dot's scale 0.8 x |q| = 0.64, not the dot 0.8; every ISA, and the inverse
+/// norms against f64.
 #[test]
 fn the_window_argmax_by_dot_and_by_max_norm() {
     use sam_runtime::engine::ops;
@@ -165,7 +168,6 @@ fn the_window_argmax_by_dot_and_by_max_norm() {
     tgt[f..2 * f].copy_from_slice(&[0.5, 0.0, 0.0]);
     tgt[4 * f..5 * f].copy_from_slice(&[1.0, 0.0, 0.0]);
     tgt[5 * f..6 * f].copy_from_slice(&[2.0, 2.0, 0.0]);
-    let src = [1.0f32, 0.0, 0.0];
     let th = Threads::new(2).unwrap();
     let stage = PerThread::new(th.count(), || Buf::zeroed(64));
     for isa in Isa::available() {
@@ -177,10 +179,12 @@ fn the_window_argmax_by_dot_and_by_max_norm() {
             let want = if n == 0.0 { 1.0 / f32::MIN_POSITIVE as f64 } else { 1.0 / n };
             assert!((v as f64 - want).abs() <= 1e-6 * want, "{isa:?} pixel {p}: {v} vs {want}");
         }
-        for (by, want_px, want_score) in [(None, [2.0, 1.0], 2.0), (Some(&inv[..]), [1.0, 1.0], 1.0)] {
+        let cases = [(1.0, None, [2.0, 1.0], 2.0), (1.0, Some(&inv[..]), [1.0, 1.0], 1.0), (0.8, None, [2.0, 1.0], 1.6), (0.8, Some(&inv[..]), [1.0, 1.0], 0.64)];
+        for (q, by, want_px, want_score) in cases {
             let (mut out, mut score, mut order) = ([[0f32; 2]], [0f32], Vec::new());
-            ops::refine(&kern, &th, &src, &tgt, 1, w, h, f, 3, &[[0, 0]], &[[1.0, 1.0]], by, &mut out, &mut score, &mut order, &stage);
-            assert_eq!((out[0], score[0]), (want_px, want_score), "{isa:?} max-norm {}", by.is_some());
+            ops::refine(&kern, &th, &[q, 0.0, 0.0], &tgt, 1, w, h, f, 3, &[[0, 0]], &[[1.0, 1.0]], by, &mut out, &mut score, &mut order, &stage);
+            assert_eq!(out[0], want_px, "{isa:?} |q| {q} max-norm {}", by.is_some());
+            assert!((score[0] - want_score).abs() <= 1e-6, "{isa:?} |q| {q} max-norm {}: logit {} vs {want_score}", by.is_some(), score[0]);
         }
     }
 }

@@ -682,8 +682,9 @@ fn inv_norm(kern: &Kernels, x: &[f32]) -> f32 {
 /// FPN features in the `win × win` window around the coarse match; the best (first on
 /// ties, positions outside the image skipped) is the refined match, its score (the dot
 /// product) in `scores`. With `inv` (the target's [`inv_norms`]) the best is by the dot
-/// over the larger of the query's and the pixel's norms (the smaller inverse norm); the
-/// score stays the dot.
+/// over the larger of the query's and the pixel's norms (the smaller inverse norm), its
+/// score that times `|q|`: `dot · min(1, |q| / |t|)`, on the dot's scale, so that the
+/// criterion that chose each window's pixel also ranks the windows.
 #[allow(clippy::too_many_arguments)]
 pub fn refine<E: Elem>(
     kern: &Kernels,
@@ -756,7 +757,7 @@ pub fn refine<E: Elem>(
             // SAFETY: the task owns entries order[i0..i1] of both.
             unsafe {
                 *(optr as *mut [f32; 2]).add(i) = best.2;
-                *(sptr as *mut f32).add(i) = best.1;
+                *(sptr as *mut f32).add(i) = by_norm.map_or(best.1, |(_, iq)| best.0 / iq);
             }
         }
     });

@@ -241,8 +241,9 @@ impl Refiner {
 
     /// Returns the window maps `[Lq, window²]`, the scores their argmax is taken over (the
     /// maps, or with the max-norm argmax each dot over the larger of the query's and the
-    /// pixel's norms, times the scale) and the refined pixel of each query, in windows of
-    /// side `window` (odd: the spec's, or scaled for finer features).
+    /// pixel's norms, times the scale), the refined pixel of each query, in windows of
+    /// side `window` (odd: the spec's, or scaled for finer features), and each window's
+    /// logit `[Lq]`: its best score on the dot's scale (the max-norm's times `|q|`).
     pub fn refine(
         &self,
         source: &Tensor,
@@ -250,7 +251,7 @@ impl Refiner {
         queries: &[[usize; 2]],
         coarse: &[[f32; 2]],
         window: usize,
-    ) -> Result<(Tensor, Tensor, Vec<[f32; 2]>)> {
+    ) -> Result<(Tensor, Tensor, Vec<[f32; 2]>, Tensor)> {
         let (_, f, h, w) = target.dims4()?;
         let flat = |t: &Tensor| -> Result<Tensor> { t.reshape((f, h * w))?.t()?.contiguous() };
         let (src, tgt) = (flat(source)?, flat(target)?);
@@ -279,12 +280,14 @@ impl Refiner {
         let desc = src.index_select(&qidx, 0)?.unsqueeze(2)?; // [lq, f, 1]
         let dots = win.matmul(&desc)?.squeeze(2)?;
         let maps = ((&dots * self.scale)? + &mask)?;
-        let ranks = match self.argmax {
-            WindowArgmax::Dot => maps.clone(),
+        let (ranks, logits) = match self.argmax {
+            WindowArgmax::Dot => (maps.clone(), maps.max(D::Minus1)?),
             WindowArgmax::MaxNorm => {
                 let inv = |t: &Tensor| -> Result<Tensor> { t.sqr()?.sum(D::Minus1)?.sqrt()?.clamp(f32::MIN_POSITIVE, f32::MAX)?.recip() };
                 let (it, iq) = (inv(&win)?, inv(&desc.squeeze(2)?)?.unsqueeze(1)?);
-                (((dots * it.broadcast_minimum(&iq)?)? * self.scale)? + mask)?
+                let ranks = (((dots * it.broadcast_minimum(&iq)?)? * self.scale)? + mask)?;
+                let logits = ranks.max_keepdim(D::Minus1)?.broadcast_div(&iq)?.squeeze(1)?;
+                (ranks, logits)
             }
         };
         let best: Vec<u32> = ranks.argmax(D::Minus1)?.to_vec1()?;
@@ -297,7 +300,7 @@ impl Refiner {
                 [(cx as isize + dx) as f32, (cy as isize + dy) as f32]
             })
             .collect();
-        Ok((maps, ranks, refined))
+        Ok((maps, ranks, refined, logits))
     }
 }
 
@@ -461,9 +464,8 @@ impl Sam {
                         c.push([cx * tx, cy * ty]);
                     }
                 }
-                let (m, rk, p) = r.refine(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
-                // The window logit: the map at the refined pixel.
-                let best: Vec<f32> = m.gather(&rk.argmax_keepdim(D::Minus1)?, D::Minus1)?.squeeze(1)?.to_vec1()?;
+                let (m, rk, p, best) = r.refine(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
+                let best: Vec<f32> = best.to_vec1()?;
                 // Per query, the candidates by map logit + window logit, highest first (a
                 // stable sort: the first on ties).
                 // The kept candidate's window map (its index among all windows) per query.
