@@ -12,6 +12,7 @@
 //! `sam eval`'s grid); `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`; `SYNTH_MUTUAL=1`: with
 //! the mutual check, which chooses among the refinement candidates; `SYNTH_SUPPORT=0`:
 //! without `MatchOptions::neighbour_support`; `SYNTH_PREWARP=0`: without `MatchOptions::prewarp`;
+//! `SYNTH_SHUFFLE_SEED=N`: `MatchOptions::shuffle_seed`;
 //! `SYNTH_HOMOGRAPHY=R` with `SYNTH_MUTUAL=1`: each pair's homography from its mutual matches
 //! as `sam eval homography --ransac-runs R` fits it, its corner error against the pair's
 //! exact warp doubled to the evaluation's 640x480 frame, and the AUC@3/5/10 over the pairs:
@@ -36,6 +37,9 @@ fn main() {
     opts.prewarp = !std::env::var("SYNTH_PREWARP").is_ok_and(|v| v == "0");
     if let Ok(v) = std::env::var("SYNTH_FILL_BELOW") {
         opts.fill_below = v.parse().expect("a count");
+    }
+    if let Ok(v) = std::env::var("SYNTH_SHUFFLE_SEED") {
+        opts.shuffle_seed = v.parse().expect("a seed");
     }
     let mut m = match args.get(6) {
         Some(w) => {

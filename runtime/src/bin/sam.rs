@@ -164,6 +164,11 @@ struct EvalArgs {
     /// homography of the first pass's mutual matches.
     #[arg(long)]
     no_prewarp: bool,
+    /// Seed of the shuffle that batches the queries (L at a time; queries attend to each
+    /// other, so each query's match depends a little on its batch): compare matchers over
+    /// several, as over RANSAC seeds.
+    #[arg(long, default_value_t = 0)]
+    shuffle_seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -199,6 +204,11 @@ struct MatchArgs {
     /// the homography of the first pass's mutual matches (kept where more matches pass).
     #[arg(long, requires = "mnn")]
     no_prewarp: bool,
+    /// Seed of the shuffle that batches the queries (L at a time; queries attend to each
+    /// other, so each query's match depends a little on its batch): compare matchers over
+    /// several, as over RANSAC seeds.
+    #[arg(long, default_value_t = 0)]
+    shuffle_seed: u64,
     /// Weights (safetensors); default: the model compiled into the binary.
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -470,7 +480,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 
 /// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
 fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
-    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp)?;
+    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed)?;
     let queries = a.queries.as_ref().map(read_queries).transpose()?;
     let start = std::time::Instant::now();
     let res = match &queries {
@@ -564,9 +574,9 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     Ok(())
 }
 
-fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
+fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
-    let opts = MatchOptions { mutual, neighbour_support, prewarp, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
+    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
     let (spec, w) = model(weights, spec)?;
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
 }
@@ -625,7 +635,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
-            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp)?;
+            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp, a.shuffle_seed)?;
             run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }
