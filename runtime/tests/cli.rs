@@ -73,6 +73,19 @@ fn cli_match_writes_json_csv_and_a_figure() {
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().next(), Some("x_source,y_source,x_target,y_target,score"));
     assert_eq!(text.lines().count(), 3);
+    // --shuffle-seed: the same queries in the same order, batched otherwise (queries attend
+    // to each other, so some scores move); without it, seed 0.
+    let read = |extra: &[&str], name: &str| {
+        let p = dir.join(name);
+        let out = run(&[&["--out", p.to_str().unwrap()], extra].concat());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&p).unwrap()).unwrap()
+    };
+    let (s0, s7, plain) = (read(&["--shuffle-seed", "0"], "s0.json"), read(&["--shuffle-seed", "7"], "s7.json"), read(&[], "plain.json"));
+    assert_eq!(s0, plain);
+    let (l0, l7) = (s0.as_array().unwrap(), s7.as_array().unwrap());
+    assert!(l0.len() == l7.len() && l0.iter().zip(l7).all(|(a, b)| a["source"] == b["source"]));
+    assert!(l0.iter().zip(l7).any(|(a, b)| a["score"] != b["score"]), "the seed changed no batch");
     // Errors: one line, non-zero exit, naming the problem.
     std::fs::write(&q, "x,y\n10,20\n5000,5\n").unwrap();
     let out = run(&["--queries", q.to_str().unwrap()]);
