@@ -205,8 +205,7 @@ struct MatchArgs {
     #[arg(long, requires = "mnn")]
     no_prewarp: bool,
     /// Seed of the shuffle that batches the queries (L at a time; queries attend to each
-    /// other, so each query's match depends a little on its batch): compare matchers over
-    /// several, as over RANSAC seeds.
+    /// other, so each query's match depends a little on its batch).
     #[arg(long, default_value_t = 0)]
     shuffle_seed: u64,
     /// Weights (safetensors); default: the model compiled into the binary.
