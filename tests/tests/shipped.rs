@@ -203,9 +203,11 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// Issue 4 asks that the mutual check keep every match of a pair matched with itself.
 /// With sam-tiny's max-norm window argmax, whose best pixel for a query's own feature is
 /// that pixel, and its windows ranked by that score, the shipped model keeps 1279 of
-/// graf's 1280 (`models/README.md`, session 29: the one left, the map prefers a repeated
-/// structure 19 px away, both ways), so this pins 99 in 100, and the kept ones right. The paper's dot argmax on the same weights keeps 1166 (a neighbour
-/// whose feature is larger along the query's wins the window): nine in ten.
+/// graf's 1280 (`models/README.md`, session 30: the one left, (740, 560), matches its own
+/// pixel, but its back-match, in another batch, ranks the next repeat of a repeated
+/// pattern first), so this pins 99 in 100, and the kept ones right. The paper's dot argmax
+/// on the same weights keeps 1166 (a neighbour whose feature is larger along the query's
+/// wins the window): nine in ten.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
