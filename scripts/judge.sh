@@ -10,7 +10,7 @@
 #
 # SAM and SYNTH_PROBE: copies of target/release/sam and target/release/examples/synth_probe
 # (copies, so that a rebuild cannot change them mid-run); extra `sam` flags go in ${SAM_FLAGS:-}
-# (`--weights F`, say). Run from the repository root, ../shared/data beside it; without
+# (`--weights F`, say), and a weights file for the synthetic part in ${SYNTH_WEIGHTS:-}. Run from the repository root, ../shared/data beside it; without
 # HELD_OUT_PHOTOS (scripts/fetch-held-out.sh) the synthetic part is skipped. 18 minutes on
 # the two-core Zen 3 host of session 30, where it reproduced the default's numbers of rule 4.
 set -euo pipefail
@@ -29,8 +29,8 @@ for s in 0 1 2; do
 done
 if [ -n "$held" ]; then
     for w in 1 2; do
-        SYNTH_PER_PAIR=1200 SYNTH_MUTUAL=1 SYNTH_HOMOGRAPHY=20 "$synth" "$held" 40 $w 320x240 0 > "$out/synth-w$w.txt"
+        SYNTH_PER_PAIR=1200 SYNTH_MUTUAL=1 SYNTH_HOMOGRAPHY=20 "$synth" "$held" 40 $w 320x240 0 ${SYNTH_WEIGHTS:-} > "$out/synth-w$w.txt"
     done
-    SYNTH_MUTUAL=1 "$synth" "$held" 40 1 320x240 0 > "$out/synth-ma.txt"
+    SYNTH_MUTUAL=1 "$synth" "$held" 40 1 320x240 0 ${SYNTH_WEIGHTS:-} > "$out/synth-ma.txt"
 fi
 python3 "$(dirname "$0")/judge_summary.py" "$out" | tee "$out/summary.txt"

@@ -273,6 +273,10 @@ struct TrainArgs {
     /// warps never draw an image matched with itself.
     #[arg(long, default_value_t = 0.0)]
     identity: f64,
+    /// Probability (0 to 1) that a query is drawn from the source's outer 8 network pixels
+    /// instead of anywhere (uniform queries put one in nine there).
+    #[arg(long, default_value_t = 0.0)]
+    border: f64,
     /// Take --init's backbone as it is (fine-tuning a trained matcher) instead of copying
     /// its refinement CNN into it.
     #[arg(long)]
@@ -339,7 +343,10 @@ fn train(a: TrainArgs) -> Result<(), String> {
     if !(a.identity.is_finite() && (0.0..=1.0).contains(&a.identity)) {
         return Err(format!("--identity must be in [0, 1], not {}", a.identity));
     }
-    cfg.warp = sam_runtime::train::synth::Warp { strength: a.warp, shift: a.shift, identity: a.identity };
+    if !(a.border.is_finite() && (0.0..=1.0).contains(&a.border)) {
+        return Err(format!("--border must be in [0, 1], not {}", a.border));
+    }
+    cfg.warp = sam_runtime::train::synth::Warp { strength: a.warp, shift: a.shift, identity: a.identity, border: a.border };
     cfg.restart = a.restart_at;
     if let Some(d) = a.decay {
         cfg.decay = d;

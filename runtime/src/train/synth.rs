@@ -200,11 +200,36 @@ pub struct Warp {
     /// matched with itself, which the warps above never draw: rotation, scale, jitter and
     /// the target's blur are always on).
     pub identity: f64,
+    /// Probability that a query is drawn from the source's outer [`BORDER_RING`] pixels
+    /// instead of anywhere: uniform queries put one in nine there, and the border is where
+    /// the matcher misses most (session 16) and where a pair matched with itself loses
+    /// its mutual matches (sessions 28-30).
+    pub border: f64,
 }
+
+/// Two token cells of the 1/4-resolution backbone, in network pixels: the border queries
+/// that a pair matched with itself loses lie in the first two cells from the edge.
+pub const BORDER_RING: usize = 8;
 
 impl Default for Warp {
     fn default() -> Warp {
-        Warp { strength: 1.0, shift: 0.0, identity: 0.0 }
+        Warp { strength: 1.0, shift: 0.0, identity: 0.0, border: 0.0 }
+    }
+}
+
+/// A query pixel: anywhere, or with probability `border` within [`BORDER_RING`] of the
+/// edge (by rejection; at 0 it draws what the uniform draw always did).
+fn draw_query(rng: &mut SplitMix, width: usize, height: usize, border: f64) -> [usize; 2] {
+    let any = |rng: &mut SplitMix| [(rng.next_u64() % width as u64) as usize, (rng.next_u64() % height as u64) as usize];
+    if border <= 0.0 {
+        return any(rng);
+    }
+    let ring = rng.uniform() < border && width > 2 * BORDER_RING && height > 2 * BORDER_RING;
+    loop {
+        let [x, y] = any(rng);
+        if !ring || x.min(y).min(width - 1 - x).min(height - 1 - y) < BORDER_RING {
+            return [x, y];
+        }
     }
 }
 
@@ -245,7 +270,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
         let Some(photo_to_tgt) = invert(&tgt_h) else { continue };
         let source = render(spec, img, &src_h, width, height, &mut rng, false);
         if w.identity > 0.0 && rng.uniform() < w.identity {
-            let qs: Vec<[usize; 2]> = (0..queries).map(|_| [(rng.next_u64() % width as u64) as usize, (rng.next_u64() % height as u64) as usize]).collect();
+            let qs: Vec<[usize; 2]> = (0..queries).map(|_| draw_query(&mut rng, width, height, w.border)).collect();
             let truth = qs.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
             let (channels, target) = (spec.input.color.channels(), source.clone());
             return Pair { width, height, channels, source, target, queries: qs, truth };
@@ -257,7 +282,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
             if qs.len() == queries {
                 break;
             }
-            let (x, y) = ((rng.next_u64() % width as u64) as usize, (rng.next_u64() % height as u64) as usize);
+            let [x, y] = draw_query(&mut rng, width, height, w.border);
             let (px, py) = apply(&src_h, x as f64, y as f64).unwrap();
             if let Some((u, v)) = apply(&photo_to_tgt, px, py) {
                 if u >= 0.0 && v >= 0.0 && u <= width as f64 - 1.0 && v <= height as f64 - 1.0 {
