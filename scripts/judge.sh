@@ -10,9 +10,10 @@
 #
 # SAM and SYNTH_PROBE: copies of target/release/sam and target/release/examples/synth_probe
 # (copies, so that a rebuild cannot change them mid-run); extra `sam` flags go in ${SAM_FLAGS:-}
-# (`--weights F`, say), and a weights file for the synthetic part in ${SYNTH_WEIGHTS:-}. Run from the repository root, ../shared/data beside it; without
-# HELD_OUT_PHOTOS (scripts/fetch-held-out.sh) the synthetic part is skipped. 18 minutes on
-# the two-core Zen 3 host of session 30, where it reproduced the default's numbers of rule 4.
+# (`--weights F`, say), and a weights file for the synthetic part in ${SYNTH_WEIGHTS:-}.
+# Run from the repository root, ../shared/data beside it; without HELD_OUT_PHOTOS
+# (scripts/fetch-held-out.sh) the synthetic part is skipped. 18 minutes on the two-core
+# Zen 3 host of session 30, where it reproduced the default's numbers of rule 4.
 set -euo pipefail
 out=$1 sam=$2 synth=$3 held=${4:-}
 data=../shared/data
