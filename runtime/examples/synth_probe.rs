@@ -65,7 +65,7 @@ fn main() {
     let mut fits = Vec::new();
     for i in 0..pairs {
         // Seeds far from training's step seeds, so these exact pairs were not trained on.
-        let p = make_pair(&spec, &photos, w, h, per_pair, Warp { strength: warp, shift, identity: 0.0, border: 0.0 }, 0x5EED_0000_0000 + i);
+        let p = make_pair(&spec, &photos, w, h, per_pair, Warp { strength: warp, shift, ..Warp::default() }, 0x5EED_0000_0000 + i);
         let (s, t) = (image_of(&spec, &p, &p.source), image_of(&spec, &p, &p.target));
         let q: Vec<[f32; 2]> = p.queries.iter().take(nq).map(|&[x, y]| [x as f32, y as f32]).collect();
         let out = m.match_points(&s, &t, &q).unwrap();

@@ -124,7 +124,7 @@ fn wider_warps_still_give_valid_pairs() {
     let photos = photos();
     for (strength, shift) in [(0.5, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (1.0, 0.25), (1.0, 0.5), (2.0, 0.5)] {
         for seed in 0..20 {
-            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength, shift, identity: 0.0, border: 0.0 }, seed);
+            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength, shift, ..Warp::default() }, seed);
             assert!(p.queries.len() >= 16 && p.queries.len() == p.truth.len());
             for (q, t) in p.queries.iter().zip(&p.truth) {
                 assert!(q[0] < 64 && q[1] < 48, "query {q:?} outside the source");
@@ -144,7 +144,7 @@ fn shifted_targets_move_the_content() {
     let spread = |shift: f64| {
         let mut worst: f64 = 0.0;
         for seed in 0..40 {
-            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { strength: 1.0, shift, identity: 0.0, border: 0.0 }, seed);
+            let p = make_pair(&spec, &photos, 64, 48, 64, Warp { shift, ..Warp::default() }, seed);
             let n = p.queries.len() as f64;
             let dx = p.queries.iter().zip(&p.truth).map(|(q, t)| t[0] as f64 - q[0] as f64).sum::<f64>() / n;
             worst = worst.max(dx.abs() / 64.0);
@@ -180,8 +180,8 @@ fn identity_pairs_are_the_source_matched_with_itself() {
 }
 
 /// Border queries: at 1 every query of a pair, warped or identity, lies within the ring of
-/// the edge; at 0 the pairs are those drawn without the option (old runs resume on them);
-/// at 0.5 the ring holds more than half the queries (a uniform draw puts 27% there).
+/// the edge; at 0.5 the ring holds more than half the queries (a uniform draw puts 27%
+/// there). That 0 draws as before is `synth`'s own test.
 #[test]
 fn border_queries_lie_near_the_edge() {
     use sam_runtime::train::synth::{make_pair, Warp, BORDER_RING};
@@ -194,8 +194,6 @@ fn border_queries_lie_near_the_edge() {
         for identity in [0.0, 1.0] {
             let p = make_pair(&spec, &photos, w, h, 64, Warp { identity, border: 1.0, ..Warp::default() }, seed);
             assert!(!p.queries.is_empty() && p.queries.iter().all(in_ring), "seed {seed}: a query off the ring");
-            let (a, b) = (make_pair(&spec, &photos, w, h, 64, Warp { identity, border: 0.0, ..Warp::default() }, seed), make_pair(&spec, &photos, w, h, 64, Warp { identity, ..Warp::default() }, seed));
-            assert!(a.source == b.source && a.target == b.target && a.queries == b.queries && a.truth == b.truth);
         }
         let p = make_pair(&spec, &photos, w, h, 64, Warp { identity: 1.0, border: 0.5, ..Warp::default() }, seed);
         ring += p.queries.iter().filter(|q| in_ring(q)).count();

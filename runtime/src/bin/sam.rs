@@ -337,16 +337,13 @@ fn train(a: TrainArgs) -> Result<(), String> {
     if !(a.warp.is_finite() && a.warp > 0.0 && a.warp <= 4.0) {
         return Err(format!("--warp must be in (0, 4], not {}", a.warp));
     }
-    if !(a.shift.is_finite() && (0.0..=0.5).contains(&a.shift)) {
-        return Err(format!("--shift must be in [0, 0.5], not {}", a.shift));
-    }
-    if !(a.identity.is_finite() && (0.0..=1.0).contains(&a.identity)) {
-        return Err(format!("--identity must be in [0, 1], not {}", a.identity));
-    }
-    if !(a.border.is_finite() && (0.0..=1.0).contains(&a.border)) {
-        return Err(format!("--border must be in [0, 1], not {}", a.border));
-    }
-    cfg.warp = sam_runtime::train::synth::Warp { strength: a.warp, shift: a.shift, identity: a.identity, border: a.border };
+    let within = |flag: &str, v: f64, max: f64| if v.is_finite() && (0.0..=max).contains(&v) { Ok(v) } else { Err(format!("{flag} must be in [0, {max}], not {v}")) };
+    cfg.warp = sam_runtime::train::synth::Warp {
+        strength: a.warp,
+        shift: within("--shift", a.shift, 0.5)?,
+        identity: within("--identity", a.identity, 1.0)?,
+        border: within("--border", a.border, 1.0)?,
+    };
     cfg.restart = a.restart_at;
     if let Some(d) = a.decay {
         cfg.decay = d;

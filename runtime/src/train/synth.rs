@@ -301,6 +301,17 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
 mod tests {
     use super::*;
 
+    /// At border 0 a query is the draw every run before `--border` made: two numbers, x
+    /// then y (so that old runs resume on the same pairs).
+    #[test]
+    fn border_zero_draws_as_before() {
+        let (mut a, mut b) = (SplitMix::new(9), SplitMix::new(9));
+        for _ in 0..100 {
+            let old = [(b.next_u64() % 320) as usize, (b.next_u64() % 240) as usize];
+            assert_eq!(draw_query(&mut a, 320, 240, 0.0), old);
+        }
+    }
+
     #[test]
     fn homography_from_points_maps_the_points() {
         let from = [(0.0, 0.0), (10.0, 0.0), (10.0, 8.0), (0.0, 8.0)];
