@@ -65,7 +65,7 @@ fn cli_match_writes_json_csv_and_a_figure() {
         assert!(list[0].get(key).is_some(), "JSON lacks {key}");
     }
     assert!(image::open(dir.join("m.png")).is_ok());
-    let csv = dir.join("m.csv");
+    let csv = dir.join("m.CSV"); // the extension in any case
     let q = dir.join("q.txt");
     std::fs::write(&q, "x,y\n10,20\n100.5,200\n").unwrap();
     let out = run(&["--queries", q.to_str().unwrap(), "--out", csv.to_str().unwrap()]);
@@ -178,8 +178,9 @@ fn cli_checks_every_output_path_before_the_work() {
     let g = g.to_str().unwrap();
     // The source does not exist either: the output's error comes first, so it was checked
     // before anything was read or matched.
-    let cases: [(&[&str], &str); 6] = [
+    let cases: [(&[&str], &str); 7] = [
         (&["match", "/no/such.png", g, "--out", "/no/dir/m.json"], "folder /no/dir does not exist"),
+        (&["match", "/no/such.png", g, "--out", "/tmp/m.txt"], "written as .json or .csv"),
         (&["match", "/no/such.png", g, "--viz", "/tmp/m.bmpx"], "not an image format"),
         (&["match", "/no/such.png", g, "--out", "/tmp"], "is a folder"),
         (&["maps", "/no/such.png", g, "--query", "1,1", "--out", "/no/dir/m.png"], "folder /no/dir does not exist"),

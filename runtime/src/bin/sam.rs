@@ -500,9 +500,18 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     if !sam_runtime::variants().contains(&a.variant.as_str()) {
         return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
     }
-    if let Some(p) = &a.out {
-        writable(p, false)?;
-    }
+    // The format from the name, checked before the work like the path.
+    let csv = match &a.out {
+        Some(p) => {
+            writable(p, false)?;
+            match p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+                Some("csv") => true,
+                Some("json") => false,
+                _ => return Err(format!("{}: the matches are written as .json or .csv", p.display())),
+            }
+        }
+        None => false,
+    };
     if let Some(p) = &a.viz {
         writable(p, true)?;
     }
@@ -530,7 +539,7 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     };
     match &a.out {
         Some(p) => {
-            let text = if p.extension().and_then(|e| e.to_str()) == Some("csv") {
+            let text = if csv {
                 let mut s = String::from(if a.mnn { "x_source,y_source,x_target,y_target,score,mutual\n" } else { "x_source,y_source,x_target,y_target,score\n" });
                 for x in &res.matches {
                     s.push_str(&format!("{},{},{},{},{}", x.source[0], x.source[1], x.target[0], x.target[1], x.score));
