@@ -203,6 +203,54 @@ fn border_queries_lie_near_the_edge() {
     assert!((0.5..0.8).contains(&f), "{ring} of {all} queries in the ring at 0.5");
 }
 
+/// Local repeats: at 1 an identity pair's source is the one drawn without them but for a
+/// rectangle of nearby content copied in (at most 32 pixels a side, from 6 to 24 pixels
+/// away), the target the same image, and half the queries lie on the repeat.
+#[test]
+fn repeats_copy_nearby_content_into_identity_pairs() {
+    use sam_runtime::train::synth::{make_pair, Warp};
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    let (w, h) = (320, 240);
+    let (mut near, mut all, mut changed) = (0, 0, 0);
+    for seed in 0..20 {
+        let plain = make_pair(&spec, &photos, w, h, 64, Warp { identity: 1.0, ..Warp::default() }, seed);
+        let p = make_pair(&spec, &photos, w, h, 64, Warp { identity: 1.0, repeat: 1.0, ..Warp::default() }, seed);
+        assert_eq!(p.target, p.source);
+        assert!(p.queries.iter().zip(&p.truth).all(|(q, t)| [q[0] as f32, q[1] as f32] == *t));
+        let at = |img: &[f32], x: usize, y: usize| (0..p.channels).map(|c| img[c * w * h + y * w + x]).collect::<Vec<f32>>();
+        let diff: Vec<[usize; 2]> = (0..h).flat_map(|y| (0..w).map(move |x| [x, y])).filter(|&[x, y]| at(&p.source, x, y) != at(&plain.source, x, y)).collect();
+        if diff.is_empty() {
+            continue; // a copy of flat content changes nothing
+        }
+        changed += 1;
+        let (x0, x1) = (diff.iter().map(|d| d[0]).min().unwrap(), diff.iter().map(|d| d[0]).max().unwrap());
+        let (y0, y1) = (diff.iter().map(|d| d[1]).min().unwrap(), diff.iter().map(|d| d[1]).max().unwrap());
+        assert!(x1 - x0 < 32 && y1 - y0 < 32, "seed {seed}: changes span {x0}..={x1} x {y0}..={y1}");
+        // Some offset of 6-24 pixels explains every changed pixel as a copy.
+        let copy = (-24isize..=24).flat_map(|dy| (-24isize..=24).map(move |dx| (dx, dy))).find(|&(dx, dy)| {
+            (36..=576).contains(&(dx * dx + dy * dy))
+                && diff.iter().all(|&[x, y]| {
+                    let (sx, sy) = (x as isize - dx, y as isize - dy);
+                    sx >= 0 && sy >= 0 && (sx as usize) < w && (sy as usize) < h && at(&p.source, x, y) == at(&plain.source, sx as usize, sy as usize)
+                })
+        });
+        let (dx, dy) = copy.unwrap_or_else(|| panic!("seed {seed}: the changes are no copy of nearby content"));
+        // The twin holds the changes and is at most 32 a side: it lies in these bounds.
+        let (bx, by) = ((x1 as isize - 31, x0 as isize + 31), (y1 as isize - 31, y0 as isize + 31));
+        let on = |q: &[usize; 2], ox: isize, oy: isize| {
+            let (x, y) = (q[0] as isize - ox, q[1] as isize - oy);
+            (bx.0..=bx.1).contains(&x) && (by.0..=by.1).contains(&y)
+        };
+        near += p.queries.iter().filter(|q| on(q, 0, 0) || on(q, dx, dy)).count();
+        all += p.queries.len();
+    }
+    assert!(changed >= 15, "only {changed} of 20 pairs changed");
+    // Half the queries on the repeat; a uniform draw puts at most a tenth in these bounds.
+    let f = near as f64 / all as f64;
+    assert!(f > 0.4, "{near} of {all} queries near the repeat");
+}
+
 /// The loss's fused cross-entropy against candle's differentiable composite (log_softmax,
 /// gather, mean): value and gradient; a target outside the classes is an error.
 #[test]

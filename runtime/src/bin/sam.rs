@@ -277,6 +277,10 @@ struct TrainArgs {
     /// instead of anywhere (uniform queries put one in nine there).
     #[arg(long, default_value_t = 0.0)]
     border: f64,
+    /// Probability (0 to 1) that an identity pair's source holds a local repeat: a
+    /// rectangle copied beside itself, half the pair's queries on the two.
+    #[arg(long, default_value_t = 0.0)]
+    repeat: f64,
     /// Take --init's backbone as it is (fine-tuning a trained matcher) instead of copying
     /// its refinement CNN into it.
     #[arg(long)]
@@ -343,6 +347,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
         shift: within("--shift", a.shift, 0.5)?,
         identity: within("--identity", a.identity, 1.0)?,
         border: within("--border", a.border, 1.0)?,
+        repeat: within("--repeat", a.repeat, 1.0)?,
     };
     cfg.restart = a.restart_at;
     if let Some(d) = a.decay {

@@ -205,6 +205,65 @@ pub struct Warp {
     /// the matcher misses most (session 16) and where a pair matched with itself loses
     /// its mutual matches (sessions 28-30).
     pub border: f64,
+    /// Probability that an identity pair's source gets a local repeat: a rectangle copied
+    /// beside itself ([`Repeat`]), half the pair's queries drawn from the two. Matched with
+    /// itself, such an image tells a query's own pixel from its twin by position alone,
+    /// which real repeated structure needs (graf matched with itself loses such queries).
+    pub repeat: f64,
+}
+
+/// A rectangle of the source (`x`, `y`: its corner; `w`, `h`: its sides) and its copy at
+/// `x + dx`, `y + dy`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Repeat {
+    pub x: usize,
+    pub y: usize,
+    pub w: usize,
+    pub h: usize,
+    pub dx: isize,
+    pub dy: isize,
+}
+
+impl Repeat {
+    /// A rectangle 8 to 32 pixels a side and an offset 6 to 24 pixels long in any
+    /// direction, both inside a `width` x `height` image (None where it cannot fit).
+    fn draw(rng: &mut SplitMix, width: usize, height: usize) -> Option<Repeat> {
+        let (w, h) = (8 + (rng.next_u64() % 25) as usize, 8 + (rng.next_u64() % 25) as usize);
+        let (len, ang) = (6.0 + rng.uniform() * 18.0, rng.uniform() * std::f64::consts::TAU);
+        let (dx, dy) = ((len * ang.cos()).round() as isize, (len * ang.sin()).round() as isize);
+        // The corner's range: both rectangles inside the image.
+        let span = |side: usize, d: isize, size: usize| {
+            let room = size as isize - side as isize - d.abs();
+            let lo = (-d).max(0) as usize;
+            (room >= 0).then(|| (lo, lo + room as usize))
+        };
+        let ((x0, x1), (y0, y1)) = (span(w, dx, width)?, span(h, dy, height)?);
+        let x = x0 + (rng.next_u64() % (x1 - x0 + 1) as u64) as usize;
+        let y = y0 + (rng.next_u64() % (y1 - y0 + 1) as u64) as usize;
+        Some(Repeat { x, y, w, h, dx, dy })
+    }
+
+    /// Copies the rectangle onto its twin in every channel (from a snapshot: they may overlap).
+    fn apply(&self, img: &mut [f32], channels: usize, width: usize, height: usize) {
+        for c in 0..channels {
+            let plane = &mut img[c * width * height..(c + 1) * width * height];
+            let patch: Vec<f32> = (0..self.h).flat_map(|r| plane[(self.y + r) * width + self.x..][..self.w].to_vec()).collect();
+            for r in 0..self.h {
+                let (ty, tx) = ((self.y + r) as isize + self.dy, self.x as isize + self.dx);
+                plane[ty as usize * width + tx as usize..][..self.w].copy_from_slice(&patch[r * self.w..][..self.w]);
+            }
+        }
+    }
+
+    /// A pixel of the rectangle or of its twin, either with even odds.
+    fn query(&self, rng: &mut SplitMix) -> [usize; 2] {
+        let (x, y) = (self.x + (rng.next_u64() % self.w as u64) as usize, self.y + (rng.next_u64() % self.h as u64) as usize);
+        if rng.uniform() < 0.5 {
+            [x, y]
+        } else {
+            [(x as isize + self.dx) as usize, (y as isize + self.dy) as usize]
+        }
+    }
 }
 
 /// Two token cells of the 1/4-resolution backbone, in network pixels: the border queries
@@ -213,7 +272,7 @@ pub const BORDER_RING: usize = 8;
 
 impl Default for Warp {
     fn default() -> Warp {
-        Warp { strength: 1.0, shift: 0.0, identity: 0.0, border: 0.0 }
+        Warp { strength: 1.0, shift: 0.0, identity: 0.0, border: 0.0, repeat: 0.0 }
     }
 }
 
@@ -268,11 +327,21 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
         }
         let Some(tgt_h) = from_points(&corners, &photo_pts) else { continue };
         let Some(photo_to_tgt) = invert(&tgt_h) else { continue };
-        let source = render(spec, img, &src_h, width, height, &mut rng, false);
+        let mut source = render(spec, img, &src_h, width, height, &mut rng, false);
         if w.identity > 0.0 && rng.uniform() < w.identity {
-            let qs: Vec<[usize; 2]> = (0..queries).map(|_| draw_query(&mut rng, width, height, w.border)).collect();
+            let channels = spec.input.color.channels();
+            let rep = if w.repeat > 0.0 && rng.uniform() < w.repeat { Repeat::draw(&mut rng, width, height) } else { None };
+            if let Some(r) = &rep {
+                r.apply(&mut source, channels, width, height);
+            }
+            let qs: Vec<[usize; 2]> = (0..queries)
+                .map(|_| match &rep {
+                    Some(r) if rng.uniform() < 0.5 => r.query(&mut rng),
+                    _ => draw_query(&mut rng, width, height, w.border),
+                })
+                .collect();
             let truth = qs.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
-            let (channels, target) = (spec.input.color.channels(), source.clone());
+            let target = source.clone();
             return Pair { width, height, channels, source, target, queries: qs, truth };
         }
         let target = render(spec, img, &tgt_h, width, height, &mut rng, true);
@@ -310,6 +379,44 @@ mod tests {
             let old = [(b.next_u64() % 320) as usize, (b.next_u64() % 240) as usize];
             assert_eq!(draw_query(&mut a, 320, 240, 0.0), old);
         }
+    }
+
+    /// Every drawn repeat fits the image, both rectangles; its copy equals the original
+    /// rectangle and changes nothing else; its queries lie on one of the two.
+    #[test]
+    fn a_repeat_copies_a_rectangle_beside_itself() {
+        let mut rng = SplitMix::new(5);
+        let (width, height) = (64, 40);
+        let mut drawn = 0;
+        for _ in 0..200 {
+            let Some(r) = Repeat::draw(&mut rng, width, height) else { continue };
+            drawn += 1;
+            let len = ((r.dx * r.dx + r.dy * r.dy) as f64).sqrt();
+            assert!((8..=32).contains(&r.w) && (8..=32).contains(&r.h) && (5.0..=25.0).contains(&len), "{r:?}");
+            let (tx, ty) = (r.x as isize + r.dx, r.y as isize + r.dy);
+            assert!(r.x + r.w <= width && r.y + r.h <= height && tx >= 0 && ty >= 0 && tx as usize + r.w <= width && ty as usize + r.h <= height, "{r:?}");
+            let old: Vec<f32> = (0..2 * width * height).map(|_| rng.uniform() as f32).collect();
+            let mut img = old.clone();
+            r.apply(&mut img, 2, width, height);
+            for c in 0..2 {
+                for y in 0..height {
+                    for x in 0..width {
+                        let (sx, sy) = (x as isize - r.dx, y as isize - r.dy);
+                        let in_twin = sx >= r.x as isize && sy >= r.y as isize && sx < (r.x + r.w) as isize && sy < (r.y + r.h) as isize;
+                        let want = if in_twin { old[c * width * height + sy as usize * width + sx as usize] } else { old[c * width * height + y * width + x] };
+                        assert_eq!(img[c * width * height + y * width + x], want, "{r:?} at ({x}, {y})");
+                    }
+                }
+            }
+            for _ in 0..20 {
+                let [x, y] = r.query(&mut rng);
+                let on = |x: isize, y: isize| x >= r.x as isize && y >= r.y as isize && x < (r.x + r.w) as isize && y < (r.y + r.h) as isize;
+                assert!(on(x as isize, y as isize) || on(x as isize - r.dx, y as isize - r.dy), "({x}, {y}) off {r:?}");
+            }
+        }
+        assert!(drawn > 150, "only {drawn} of 200 repeats fit a 64x40 image");
+        // One that cannot fit: no rectangle of 8 beside itself in 10 pixels.
+        assert!((0..50).all(|_| Repeat::draw(&mut rng, 10, 10).is_none()));
     }
 
     #[test]
