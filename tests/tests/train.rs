@@ -204,8 +204,8 @@ fn border_queries_lie_near_the_edge() {
 }
 
 /// Local repeats: at 1 an identity pair's source is the one drawn without them but for a
-/// rectangle of nearby content copied in (at most 32 pixels a side, from 6 to 24 pixels
-/// away), the target the same image, and half the queries lie on the repeat.
+/// rectangle of nearby content copied in (at most 32 pixels a side, 6 to 24 pixels away),
+/// the target the same image, and half the queries lie on the repeat.
 #[test]
 fn repeats_copy_nearby_content_into_identity_pairs() {
     use sam_runtime::train::synth::{make_pair, Warp};
@@ -227,9 +227,10 @@ fn repeats_copy_nearby_content_into_identity_pairs() {
         let (x0, x1) = (diff.iter().map(|d| d[0]).min().unwrap(), diff.iter().map(|d| d[0]).max().unwrap());
         let (y0, y1) = (diff.iter().map(|d| d[1]).min().unwrap(), diff.iter().map(|d| d[1]).max().unwrap());
         assert!(x1 - x0 < 32 && y1 - y0 < 32, "seed {seed}: changes span {x0}..={x1} x {y0}..={y1}");
-        // Some offset of 6-24 pixels explains every changed pixel as a copy.
-        let copy = (-24isize..=24).flat_map(|dy| (-24isize..=24).map(move |dx| (dx, dy))).find(|&(dx, dy)| {
-            (36..=576).contains(&(dx * dx + dy * dy))
+        // Some offset of 6-24 pixels (5-25 once rounded to whole pixels) explains every
+        // changed pixel as a copy.
+        let copy = (-25isize..=25).flat_map(|dy| (-25isize..=25).map(move |dx| (dx, dy))).find(|&(dx, dy)| {
+            (25..=625).contains(&(dx * dx + dy * dy))
                 && diff.iter().all(|&[x, y]| {
                     let (sx, sy) = (x as isize - dx, y as isize - dy);
                     sx >= 0 && sy >= 0 && (sx as usize) < w && (sy as usize) < h && at(&p.source, x, y) == at(&plain.source, sx as usize, sy as usize)

@@ -207,8 +207,9 @@ pub struct Warp {
     pub border: f64,
     /// Probability that an identity pair's source gets a local repeat: a rectangle copied
     /// beside itself ([`Repeat`]), half the pair's queries drawn from the two. Matched with
-    /// itself, such an image tells a query's own pixel from its twin by position alone,
-    /// which real repeated structure needs (graf matched with itself loses such queries).
+    /// itself, such an image tells a query's own pixel from its twin by position alone.
+    /// (Tried in session 32 for graf's self-pair misses, which turned out to lie on a
+    /// line: it kept them as they were.)
     pub repeat: f64,
 }
 
