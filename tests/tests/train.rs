@@ -252,6 +252,30 @@ fn repeats_copy_nearby_content_into_identity_pairs() {
     assert!(f > 0.4, "{near} of {all} queries near the repeat");
 }
 
+/// Clustered queries: at 1 an identity pair's queries (all valid, so no group is broken)
+/// come in groups of five within 12 pixels of the group's first on each axis; uniform
+/// queries do not (the same check fails on them).
+#[test]
+fn clustered_queries_come_in_groups_of_five() {
+    use sam_runtime::train::synth::{make_pair, Warp, CLUSTER, CLUSTER_REACH};
+    let spec = common::tiny_spec(64);
+    let photos = photos();
+    let grouped = |qs: &[[usize; 2]]| {
+        qs.chunks(CLUSTER).all(|g| g.iter().all(|q| q[0].abs_diff(g[0][0]) <= CLUSTER_REACH && q[1].abs_diff(g[0][1]) <= CLUSTER_REACH))
+    };
+    let (mut spread, mut uniform_grouped) = (0, 0);
+    for seed in 0..10 {
+        let p = make_pair(&spec, &photos, 160, 120, 64, Warp { identity: 1.0, cluster: 1.0, ..Warp::default() }, seed);
+        assert_eq!(p.queries.len(), 64);
+        assert!(grouped(&p.queries), "seed {seed}: {:?}", p.queries);
+        spread += p.queries.chunks(CLUSTER).filter(|g| g.iter().any(|q| q != &g[0])).count();
+        let u = make_pair(&spec, &photos, 160, 120, 64, Warp { identity: 1.0, ..Warp::default() }, seed);
+        uniform_grouped += grouped(&u.queries) as usize;
+    }
+    assert!(spread > 100, "only {spread} of 130 groups spread out");
+    assert_eq!(uniform_grouped, 0, "uniform queries passed as clustered");
+}
+
 /// The loss's fused cross-entropy against candle's differentiable composite (log_softmax,
 /// gather, mean): value and gradient; a target outside the classes is an error.
 #[test]

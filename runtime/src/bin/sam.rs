@@ -281,6 +281,10 @@ struct TrainArgs {
     /// rectangle copied beside itself, half the pair's queries on the two.
     #[arg(long, default_value_t = 0.0)]
     repeat: f64,
+    /// Probability (0 to 1) that a pair's queries come in clusters of five within 12
+    /// network pixels, as the mutual check's back pass batches each query's candidates.
+    #[arg(long, default_value_t = 0.0)]
+    cluster: f64,
     /// Take --init's backbone as it is (fine-tuning a trained matcher) instead of copying
     /// its refinement CNN into it.
     #[arg(long)]
@@ -348,6 +352,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
         identity: within("--identity", a.identity, 1.0)?,
         border: within("--border", a.border, 1.0)?,
         repeat: within("--repeat", a.repeat, 1.0)?,
+        cluster: within("--cluster", a.cluster, 1.0)?,
     };
     cfg.restart = a.restart_at;
     if let Some(d) = a.decay {

@@ -211,6 +211,43 @@ pub struct Warp {
     /// (Tried in session 32 for graf's self-pair misses, which turned out to lie on a
     /// line: it kept them as they were.)
     pub repeat: f64,
+    /// Probability that a pair's queries come in groups of [`CLUSTER`]: a centre drawn as
+    /// any query and the rest within [`CLUSTER_REACH`] of it on each axis, as the mutual
+    /// check's back pass batches each query's candidates (uniform queries never cluster).
+    pub cluster: f64,
+}
+
+/// Queries a cluster: the back pass's candidates a query.
+pub const CLUSTER: usize = 5;
+/// How far a cluster's queries lie from its centre on each axis, network pixels: the
+/// spread of one query's candidates (three token cells).
+pub const CLUSTER_REACH: usize = 12;
+
+/// Draws a pair's queries, one at a time: independent, or in clusters.
+struct Queries {
+    cluster: bool,
+    centre: [usize; 2],
+    left: usize,
+}
+
+impl Queries {
+    fn next(&mut self, rng: &mut SplitMix, width: usize, height: usize, border: f64) -> [usize; 2] {
+        if !self.cluster {
+            return draw_query(rng, width, height, border);
+        }
+        if self.left == 0 {
+            self.centre = draw_query(rng, width, height, border);
+            self.left = CLUSTER - 1;
+            return self.centre;
+        }
+        self.left -= 1;
+        let near = |c: usize, size: usize, rng: &mut SplitMix| {
+            let (lo, hi) = (c.saturating_sub(CLUSTER_REACH), (c + CLUSTER_REACH).min(size - 1));
+            lo + (rng.next_u64() % (hi - lo + 1) as u64) as usize
+        };
+        let x = near(self.centre[0], width, rng);
+        [x, near(self.centre[1], height, rng)]
+    }
 }
 
 /// A rectangle of the source (`x`, `y`: its corner; `w`, `h`: its sides) and its copy at
@@ -273,7 +310,7 @@ pub const BORDER_RING: usize = 8;
 
 impl Default for Warp {
     fn default() -> Warp {
-        Warp { strength: 1.0, shift: 0.0, identity: 0.0, border: 0.0, repeat: 0.0 }
+        Warp { strength: 1.0, shift: 0.0, identity: 0.0, border: 0.0, repeat: 0.0, cluster: 0.0 }
     }
 }
 
@@ -329,6 +366,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
         let Some(tgt_h) = from_points(&corners, &photo_pts) else { continue };
         let Some(photo_to_tgt) = invert(&tgt_h) else { continue };
         let mut source = render(spec, img, &src_h, width, height, &mut rng, false);
+        let mut draw = Queries { cluster: w.cluster > 0.0 && rng.uniform() < w.cluster, centre: [0, 0], left: 0 };
         if w.identity > 0.0 && rng.uniform() < w.identity {
             let channels = spec.input.color.channels();
             let rep = if w.repeat > 0.0 && rng.uniform() < w.repeat { Repeat::draw(&mut rng, width, height) } else { None };
@@ -338,7 +376,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
             let qs: Vec<[usize; 2]> = (0..queries)
                 .map(|_| match &rep {
                     Some(r) if rng.uniform() < 0.5 => r.query(&mut rng),
-                    _ => draw_query(&mut rng, width, height, w.border),
+                    _ => draw.next(&mut rng, width, height, w.border),
                 })
                 .collect();
             let truth = qs.iter().map(|&[x, y]| [x as f32, y as f32]).collect();
@@ -352,7 +390,7 @@ pub fn make_pair(spec: &Spec, photos: &Photos, width: usize, height: usize, quer
             if qs.len() == queries {
                 break;
             }
-            let [x, y] = draw_query(&mut rng, width, height, w.border);
+            let [x, y] = draw.next(&mut rng, width, height, w.border);
             let (px, py) = apply(&src_h, x as f64, y as f64).unwrap();
             if let Some((u, v)) = apply(&photo_to_tgt, px, py) {
                 if u >= 0.0 && v >= 0.0 && u <= width as f64 - 1.0 && v <= height as f64 - 1.0 {
