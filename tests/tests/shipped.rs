@@ -204,8 +204,8 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// With sam-tiny's max-norm window argmax, whose best pixel for a query's own feature is
 /// that pixel, and its windows ranked by that score, the shipped model keeps 1279 of
 /// graf's 1280 (`models/README.md`, session 30: the one left, (740, 560), matches its own
-/// pixel, but its back-match, in another batch, ranks the next repeat of a repeated
-/// pattern first), so this pins 99 in 100, and the kept ones right. The paper's dot argmax
+/// pixel, but its back-match, in another batch, ranks another point of the line it lies
+/// on first: session 32), so this pins 99 in 100, and the kept ones right. The paper's dot argmax
 /// on the same weights keeps 1166 (a neighbour whose feature is larger along the query's
 /// wins the window): nine in ten.
 #[test]
