@@ -285,7 +285,7 @@ impl Repeat {
     fn apply(&self, img: &mut [f32], channels: usize, width: usize, height: usize) {
         for c in 0..channels {
             let plane = &mut img[c * width * height..(c + 1) * width * height];
-            let patch: Vec<f32> = (0..self.h).flat_map(|r| plane[(self.y + r) * width + self.x..][..self.w].to_vec()).collect();
+            let patch: Vec<f32> = (0..self.h).flat_map(|r| plane[(self.y + r) * width + self.x..][..self.w].iter().copied()).collect();
             for r in 0..self.h {
                 let (ty, tx) = ((self.y + r) as isize + self.dy, self.x as isize + self.dx);
                 plane[ty as usize * width + tx as usize..][..self.w].copy_from_slice(&patch[r * self.w..][..self.w]);
