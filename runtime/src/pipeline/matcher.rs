@@ -80,11 +80,6 @@ pub struct MatchOptions {
     /// they stay marked not mutual, so what the mutual matches feed (homography, pose)
     /// does not change. Without it, every query, by every neighbour's best-ranked match.
     pub neighbour_support: bool,
-    /// With the mutual check: each final match not verified is matched back once more,
-    /// batched as its query was in the first pass, and is mutual if it lands there (a
-    /// second context for the back-match, which the batch it runs in can flip; see
-    /// `Matcher::mirror_verify`). No match moves.
-    pub mirror_check: bool,
     /// With the mutual check: match again with one image warped into the other's frame by
     /// the homography (RANSAC, 3 px) of the first pass's mutual matches, in both
     /// directions (the target into the source's frame, the source into the target's), and
@@ -111,7 +106,6 @@ impl Default for MatchOptions {
             shuffle_seed: 0,
             fill_below: 48,
             neighbour_support: true,
-            mirror_check: false,
             #[cfg(feature = "geometry")]
             prewarp: true,
         }
@@ -202,36 +196,9 @@ impl<E: Elem> Matcher<E> {
         let first = self.match_once(source, target, queries, Pass::First)?;
         #[cfg(feature = "geometry")]
         if self.opts.prewarp && self.opts.mutual {
-            let best = self.prewarp_search(source, target, queries, first)?;
-            return self.mirror_verify(source, target, queries, best);
+            return self.prewarp_search(source, target, queries, first);
         }
-        self.mirror_verify(source, target, queries, first)
-    }
-
-    /// [`MatchOptions::mirror_check`]: the final matches not verified go back once more,
-    /// in the pair's own frames, batched as the first pass batched their queries (back
-    /// batch k holds the matches of forward batch k's queries, verified or not, so that a
-    /// pair matched with itself replays its forward batches); only the batches holding an
-    /// unverified match run. After the passes, so that none of them changes.
-    fn mirror_verify(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], mut m: Matches) -> Result<Matches, MatchError> {
-        let unverified = |m: &Match| m.mutual == Some(false);
-        if !(self.opts.mutual && self.opts.mirror_check && m.matches.iter().any(unverified)) {
-            return Ok(m);
-        }
-        let spec = self.engine.spec().clone();
-        let (ps, pt) = (prepare(&spec, source, "source")?, prepare(&spec, target, "target")?);
-        let back_q: Vec<[usize; 2]> = m.matches.iter().map(|x| to_network(x.target, &pt)).collect();
-        let batches: Vec<Vec<usize>> =
-            self.order(queries.len()).chunks(spec.latent.queries).filter(|c| c.iter().any(|&i| unverified(&m.matches[i]))).map(<[usize]>::to_vec).collect();
-        self.slots = [0, 1];
-        let (per, back) = self.run_batches(&back_q, &batches, true)?;
-        for (i, (x, &q)) in m.matches.iter_mut().zip(queries).enumerate() {
-            let b = to_original(back[i * per].refined, &ps);
-            if unverified(x) && ((b[0] - q[0]).powi(2) + (b[1] - q[1]).powi(2)).sqrt() <= self.opts.mutual_px {
-                x.mutual = Some(true);
-            }
-        }
-        Ok(m)
+        Ok(first)
     }
 
     /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography; where that
@@ -398,37 +365,22 @@ impl<E: Elem> Matcher<E> {
         Ok(Matches { matches, source_size: [sw, sh], target_size: [target.width(), target.height()] })
     }
 
-    /// The query shuffle: indices in the order they are batched, L at a time.
-    fn order(&self, n: usize) -> Vec<usize> {
-        let mut order: Vec<usize> = (0..n).collect();
-        let mut rng = SplitMix::new(self.opts.shuffle_seed);
-        for i in (1..order.len()).rev() {
-            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
-        }
-        order
-    }
-
     /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
     /// Every query's refinement candidates, `per` each in turn, best first.
     fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<(usize, Vec<Candidate>), MatchError> {
         let l = self.engine.spec().latent.queries;
-        let order = self.order(queries.len());
-        let batches: Vec<&[usize]> = order.chunks(l).collect();
-        self.run_batches(queries, &batches, reverse)
-    }
-
-    /// Runs the given batches (indices into `queries`, at most L each); the candidates of
-    /// queries in no batch are left default.
-    fn run_batches<B: AsRef<[usize]>>(&mut self, queries: &[[usize; 2]], batches: &[B], reverse: bool) -> Result<(usize, Vec<Candidate>), MatchError> {
-        let l = self.engine.spec().latent.queries;
-        let order: Vec<usize> = batches.iter().flat_map(|b| b.as_ref().iter().copied()).collect();
+        let mut order: Vec<usize> = (0..queries.len()).collect();
+        let mut rng = SplitMix::new(self.opts.shuffle_seed);
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
         // Every batch's candidates (of its own queries, not the context filling it), in
         // the shuffled order, refined together at the end: one sweep over the target's
         // features instead of one a batch (the same bits, a third of the time).
         let mut all = BatchMatches::default();
         let mut gathered = Vec::with_capacity(queries.len());
         let mut batch = Vec::with_capacity(l);
-        for chunk in batches.iter().map(|b| b.as_ref()) {
+        for chunk in order.chunks(l) {
             batch.clear();
             batch.extend(chunk.iter().map(|&i| queries[i]));
             let [a, b] = self.enc.get_disjoint_mut(self.slots).expect("two slots");
