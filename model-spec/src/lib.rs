@@ -507,6 +507,12 @@ impl Validator {
                 self.err("refinement.fpn_channels", "must be positive");
             }
             self.positive_finite("refinement.scale", r.scale);
+            if let Some(w) = r.rank_scale {
+                self.positive_finite("refinement.rank_scale", w);
+            }
+            if 2 * r.edge_snap >= r.window {
+                self.err("refinement.edge_snap", format!("must be under half the window ({}), got {}", r.window, r.edge_snap));
+            }
             if !(1..=7).contains(&r.candidates) {
                 // The engine's one-pass selection keeps 9(k-1)+1 <= 64 cells.
                 self.err("refinement.candidates", format!("must be 1 to 7, got {}", r.candidates));
@@ -604,6 +610,9 @@ impl Validator {
         }
         self.positive_finite("latent.norm_eps", l.norm_eps);
         self.positive_finite("head.scale", s.head.scale);
+        if !(1..=16).contains(&s.head.contexts) {
+            self.err("head.contexts", format!("must be 1 to 16, got {}", s.head.contexts));
+        }
     }
 
     /// Checks one CNN and returns its total stride.

@@ -177,6 +177,13 @@ pub struct Head {
     /// Correspondence map `C[i, t] = scale * <h_i, H_out[t]>`; argmax does not depend on it,
     /// the loss does.
     pub scale: f64,
+    /// Each query's map is the mean of its maps in this many batch contexts: the matcher
+    /// runs its queries in as many shuffles (the first the paper's), and the queries of a
+    /// batch attend to each other, so one shuffle's maps depend on it. Not in the paper
+    /// (1, the default): averaging removes most of that dependence, so that on a pair
+    /// matched with itself a query's back-match replays its forward match.
+    #[serde(default = "one")]
+    pub contexts: usize,
 }
 
 /// Upsampling of a feature map by an integer factor.
@@ -241,6 +248,22 @@ pub struct Refinement {
     /// The window's argmax (absent: the dot product's).
     #[serde(default)]
     pub argmax: WindowArgmax,
+    /// The weight of the refinement logit (the window's best score on the dot's scale)
+    /// where it ranks the candidates against their map logits (absent: `scale`).
+    #[serde(default)]
+    pub rank_scale: Option<f64>,
+    /// A window that stops at most this many pixels short of an image edge is moved onto
+    /// it, the same size (absent: 0, never): a match at the edge is otherwise out of reach
+    /// of a window centred on the cell beside the edge's.
+    #[serde(default)]
+    pub edge_snap: usize,
+}
+
+impl Refinement {
+    /// The weight of the refinement logit in the candidates' ranking.
+    pub fn rank_scale(&self) -> f64 {
+        self.rank_scale.unwrap_or(self.scale)
+    }
 }
 
 fn one() -> usize {

@@ -148,7 +148,7 @@ fn refine(c: &mut Criterion) {
     for (name, isa) in [("engine", Isa::detect()), ("scalar", Isa::Scalar)] {
         let kern = isa.kernels().unwrap();
         g.bench_function(BenchmarkId::new(name, "sam-tiny 1280 windows 27x27x32 on 800x640"), |b| {
-            b.iter(|| ops::refine(&kern, &th, &src, &tgt, w, w, h, f, win, &queries, &coarse, None, &mut out, &mut scores, &mut order, &stage))
+            b.iter(|| ops::refine(&kern, &th, &src, &tgt, w, w, h, f, win, 0, &queries, &coarse, None, &mut out, &mut scores, &mut order, &stage))
         });
     }
     g.finish();

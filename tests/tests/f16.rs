@@ -198,7 +198,7 @@ fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32
     let (f, win) = (spec.refinement.fpn_channels, spec.refinement.window as isize);
     let (w, h) = (r.tgt.width, r.tgt.height);
     let desc = &r.src.refine[(q[1] * r.src.width + q[0]) * f..][..f];
-    let c = ops::window_centre(centre, w, h);
+    let c = ops::window_centre(centre, w, h, (win / 2) as usize, spec.refinement.edge_snap);
     let norm = |v: &[f32]| v.iter().map(|a| a * a).sum::<f32>().sqrt();
     let desc_norm = norm(desc);
     let mut s: Vec<f32> = Vec::new();

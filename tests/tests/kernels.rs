@@ -182,10 +182,43 @@ fn the_window_argmax_by_dot_and_by_max_norm() {
         let cases = [(1.0, None, [2.0, 1.0], 2.0), (1.0, Some(&inv[..]), [1.0, 1.0], 1.0), (0.8, None, [2.0, 1.0], 1.6), (0.8, Some(&inv[..]), [1.0, 1.0], 0.64)];
         for (q, by, want_px, want_score) in cases {
             let (mut out, mut score, mut order) = ([[0f32; 2]], [0f32], Vec::new());
-            ops::refine(&kern, &th, &[q, 0.0, 0.0], &tgt, 1, w, h, f, 3, &[[0, 0]], &[[1.0, 1.0]], by, &mut out, &mut score, &mut order, &stage);
+            ops::refine(&kern, &th, &[q, 0.0, 0.0], &tgt, 1, w, h, f, 3, 0, &[[0, 0]], &[[1.0, 1.0]], by, &mut out, &mut score, &mut order, &stage);
             assert_eq!(out[0], want_px, "{isa:?} |q| {q} max-norm {}", by.is_some());
             assert!((score[0] - want_score).abs() <= 1e-6, "{isa:?} |q| {q} max-norm {}: logit {} vs {want_score}", by.is_some(), score[0]);
         }
+    }
+}
+
+/// Window centres, derived by hand: on a 100-pixel side with half-side 13, a centre at 14
+/// or 15 (a window from pixel 1 or 2) moves to 13 (from pixel 0) under a snap of 2, one at
+/// 16 (from 3) stays; at the far edge (last pixel 99) 84 and 85 (windows to 97, 98) move
+/// to 86, 83 stays; rounding half up and the clamp come first (-3 -> 0, 200 -> 99, and
+/// neither moves: their windows already reach the edge); a window wider than the image
+/// stays; a snap of 0 never moves one.
+#[test]
+fn window_centres_snap_onto_an_edge_1_or_2_pixels_away() {
+    use sam_runtime::engine::ops::window_centre;
+    let c = |x: f32, snap: usize| window_centre([x, 50.0], 100, 100, 13, snap)[0];
+    for (x, want) in [(13.6, 13), (14.0, 13), (14.6, 13), (15.4, 13), (15.5, 16), (84.0, 86), (85.0, 86), (83.0, 83), (86.0, 86), (-3.0, 0), (200.0, 99), (50.0, 50)] {
+        assert_eq!(c(x, 2), want, "x {x}");
+    }
+    for x in [14.0, 15.0, 84.0, 85.0] {
+        assert_eq!(c(x, 0), x as usize, "x {x} without a snap");
+    }
+    assert_eq!(window_centre([5.0, 14.0], 10, 100, 13, 2), [5, 13], "each axis on its own");
+    // The refinement itself: a target whose only strong pixel is the first column, the
+    // window (half-side 2) centred at column 3 on a 10-pixel row: out of reach without the
+    // snap, found with a snap of 1.
+    let (w, h, f) = (10usize, 1usize, 1usize);
+    let mut tgt = vec![0.1f32; w * h * f];
+    tgt[0] = 1.0;
+    let th = sam_runtime::engine::threads::Threads::new(1).unwrap();
+    let stage = sam_runtime::engine::threads::PerThread::new(th.count(), || sam_runtime::kernels::Buf::zeroed(64));
+    let kern = Isa::Scalar.kernels().unwrap();
+    for (snap, want) in [(0usize, [1.0f32, 0.0]), (1, [0.0, 0.0])] {
+        let (mut out, mut score, mut order) = ([[0f32; 2]], [0f32], Vec::new());
+        sam_runtime::engine::ops::refine(&kern, &th, &[1.0f32], &tgt, 1, w, h, f, 5, snap, &[[0, 0]], &[[3.0, 0.0]], None, &mut out, &mut score, &mut order, &stage);
+        assert_eq!(out[0], want, "snap {snap}");
     }
 }
 

@@ -205,25 +205,36 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// that pixel, and its windows ranked by that score, the shipped model keeps 1279 of
 /// graf's 1280 (`models/README.md`, session 30: the one left, (740, 560), matches its own
 /// pixel, but its back-match, in another batch, ranks another point of the line it lies
-/// on first: session 32), so this pins 99 in 100, and the kept ones right. The paper's dot argmax
-/// on the same weights keeps 1166 (a neighbour whose feature is larger along the query's
-/// wins the window): nine in ten.
+/// on first: session 32), so this pins 99 in 100, and the kept ones right. The same weights
+/// keep every match of graf and boat (session 34's candidate C4, not yet the default) with
+/// each query's map the mean over four batch contexts (`head.contexts`: a back-match then
+/// replays its forward match instead of a coin flip that its batch decides), the windows
+/// ranked mostly by their max-norm score (`refinement.rank_scale` 1.5), and windows 1 or 2
+/// pixels short of an edge moved onto it (`refinement.edge_snap`, which the first column's
+/// queries need). The paper's dot argmax on the shipped weights keeps 1166 (a neighbour
+/// whose feature is larger along the query's wins the window): nine in ten.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
     use sam_spec::WindowArgmax;
-    let src = load_image(common::data_dir().join("homography/graf/1.png")).unwrap();
-    let opts = || MatchOptions { mutual: true, ..Default::default() };
-    let (mut spec, bytes) = default_model().unwrap();
+    let opts = |contexts| MatchOptions { mutual: true, contexts, ..Default::default() };
+    let (spec, bytes) = default_model().unwrap();
     assert_eq!(spec.refinement.argmax, WindowArgmax::MaxNorm);
-    spec.refinement.argmax = WindowArgmax::Dot;
-    for (mut m, floor) in [(Matcher::<f32>::embedded(opts()).unwrap(), 99), (Matcher::<f32>::from_bytes(&spec, bytes, opts()).unwrap(), 90)] {
+    let mut dot = spec.clone();
+    dot.refinement.argmax = WindowArgmax::Dot;
+    let mut c4 = spec.clone();
+    (c4.refinement.rank_scale, c4.refinement.edge_snap) = (Some(1.5), 2);
+    let runs = [("graf", Matcher::<f32>::embedded(opts(None)).unwrap(), 99), ("graf", Matcher::from_bytes(&dot, bytes, opts(None)).unwrap(), 90)];
+    let c4_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c4, bytes, opts(Some(4))).unwrap(), 100));
+    for (pair, mut m, floor) in runs.into_iter().chain(c4_runs) {
+        let src = load_image(common::data_dir().join(format!("homography/{pair}/1.png"))).unwrap();
         let res = m.match_grid(&src, &src, 8).unwrap();
         let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
         let right = kept.iter().filter(|x| (x.source[0] - x.target[0]).hypot(x.source[1] - x.target[1]) <= 5.0).count();
-        eprintln!("{:?}: {} of {} kept, {right} of them within 5 px of their query", m.spec().refinement.argmax, kept.len(), res.matches.len());
-        assert!(kept.len() * 100 >= res.matches.len() * floor, "{} of {} kept", kept.len(), res.matches.len());
-        assert!(right * 100 >= kept.len() * 98, "{right} of {} kept within 5 px", kept.len());
+        let lost: Vec<[f32; 2]> = res.matches.iter().filter(|x| x.mutual != Some(true)).map(|x| x.source).take(8).collect();
+        eprintln!("{pair}, floor {floor}%: {} of {} kept, {right} of them within 5 px of their query; lost {lost:?}", kept.len(), res.matches.len());
+        assert!(kept.len() * 100 >= res.matches.len() * floor, "{pair}: {} of {} kept, lost {lost:?}", kept.len(), res.matches.len());
+        assert!(right * 100 >= kept.len() * 98, "{pair}: {right} of {} kept within 5 px", kept.len());
     }
 }
 

@@ -50,6 +50,10 @@ fn broken_specs_name_the_field() {
         ("window = 11", "window = 11\nlonger_side = 320", "refinement.longer_side"),
         ("window = 11", "window = 11\ncandidates = 0", "refinement.candidates"),
         ("window = 11", "window = 11\ncandidates = 8", "refinement.candidates"),
+        ("scale = 0.0625", "scale = 0.0625\ncontexts = 0", "head.contexts"),
+        ("scale = 0.0625", "scale = 0.0625\ncontexts = 17", "head.contexts"),
+        ("window = 11", "window = 11\nedge_snap = 6", "refinement.edge_snap"),
+        ("window = 11", "window = 11\nrank_scale = 0.0", "refinement.rank_scale"),
     ];
     for (from, to, field) in cases {
         let msg = rejected_field(&edit(from, to));

@@ -169,6 +169,10 @@ struct EvalArgs {
     /// several, as over RANSAC seeds.
     #[arg(long, default_value_t = 0)]
     shuffle_seed: u64,
+    /// Batch contexts (query shuffles) each query's map is averaged over (default: the
+    /// spec's `head.contexts`; 1 is the paper's single shuffle, the fastest).
+    #[arg(long)]
+    contexts: Option<usize>,
 }
 
 #[derive(clap::Args)]
@@ -208,6 +212,10 @@ struct MatchArgs {
     /// other, so each query's match depends a little on its batch).
     #[arg(long, default_value_t = 0)]
     shuffle_seed: u64,
+    /// Batch contexts (query shuffles) each query's map is averaged over (default: the
+    /// spec's `head.contexts`; 1 is the paper's single shuffle, the fastest).
+    #[arg(long)]
+    contexts: Option<usize>,
     /// Weights (safetensors); default: the model compiled into the binary.
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -493,7 +501,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 
 /// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
 fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
-    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed)?;
+    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts)?;
     let queries = a.queries.as_ref().map(read_queries).transpose()?;
     let start = std::time::Instant::now();
     let res = match &queries {
@@ -596,9 +604,10 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
     Ok(())
 }
 
-fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
+#[allow(clippy::too_many_arguments)]
+fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64, contexts: Option<usize>) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
-    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
+    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, contexts, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..Default::default() };
     let (spec, w) = model(weights, spec)?;
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
 }
@@ -657,7 +666,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
-            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp, a.shuffle_seed)?;
+            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts)?;
             run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }

@@ -857,12 +857,12 @@ impl<E: Elem> Engine<E> {
         ws.fine_r.resize(nc, [0.0; 2]);
         ws.fine_s.resize(nc, 0.0);
         ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
-            s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), &ws.fine_q, &ws.fine_c, max_norm.then(|| &target.refine_inv[..]), &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
-        let rs = s.refinement.scale as f32;
+            s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), s.refinement.edge_snap, &ws.fine_q, &ws.fine_c, max_norm.then(|| &target.refine_inv[..]), &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
+        let rs = s.refinement.rank_scale() as f32;
         ws.ranked.clear();
         for i in 0..lq {
-            // Candidates by map logit + refinement logit, highest first (a stable
-            // insertion sort: the first on ties).
+            // Candidates by map logit + `refinement.rank_scale` x refinement logit, highest
+            // first (a stable insertion sort: the first on ties).
             let logit = |j: usize| if per > 1 { out.candidates[j].score + rs * ws.fine_s[j] } else { 0.0 };
             let mut order = [0usize; MAX_CANDIDATES];
             for (n, j) in (i * per..(i + 1) * per).enumerate() {

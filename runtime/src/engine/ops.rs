@@ -602,9 +602,22 @@ fn add_bilinear<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, 
     });
 }
 
-/// Window centre for a coarse match: the pixel rounded half up, clamped to the image.
-pub fn window_centre(coarse: [f32; 2], w: usize, h: usize) -> [usize; 2] {
-    let c = |v: f32, n: usize| ((v + 0.5).floor().max(0.0) as usize).min(n - 1);
+/// Window centre for a coarse match: the pixel rounded half up, clamped to the image; a
+/// window of half-side `r` that would stop 1 to `snap` pixels short of an edge is moved onto
+/// it (`refinement.edge_snap`: otherwise the edge's pixels are out of every window's reach
+/// where the coarse match is the cell beside the edge's).
+pub fn window_centre(coarse: [f32; 2], w: usize, h: usize, r: usize, snap: usize) -> [usize; 2] {
+    let c = |v: f32, n: usize| {
+        let c = ((v + 0.5).floor().max(0.0) as usize).min(n - 1);
+        let (ci, ri, ni, sn) = (c as isize, r as isize, n as isize, snap as isize);
+        if (1..=sn).contains(&(ci - ri)) {
+            r
+        } else if (1..=sn).contains(&(ni - 1 - ci - ri)) && ni - 1 - ri >= 0 {
+            (ni - 1 - ri) as usize
+        } else {
+            c
+        }
+    };
     [c(coarse[0], w), c(coarse[1], h)]
 }
 
@@ -684,7 +697,8 @@ fn inv_norm(kern: &Kernels, x: &[f32]) -> f32 {
 /// product) in `scores`. With `inv` (the target's [`inv_norms`]) the best is by the dot
 /// over the larger of the query's and the pixel's norms (the smaller inverse norm), its
 /// score that times `|q|`: `dot · min(1, |q| / |t|)`, on the dot's scale, so that the
-/// criterion that chose each window's pixel also ranks the windows.
+/// criterion that chose each window's pixel also ranks the windows. Windows are centred
+/// by [`window_centre`] (`snap`: `refinement.edge_snap`).
 #[allow(clippy::too_many_arguments)]
 pub fn refine<E: Elem>(
     kern: &Kernels,
@@ -696,6 +710,7 @@ pub fn refine<E: Elem>(
     thh: usize,
     f: usize,
     win: usize,
+    snap: usize,
     queries: &[[usize; 2]],
     coarse: &[[f32; 2]],
     inv: Option<&[f32]>,
@@ -713,7 +728,7 @@ pub fn refine<E: Elem>(
     order.clear();
     order.extend(0..queries.len());
     order.sort_unstable_by_key(|&i| {
-        let [x, y] = window_centre(coarse[i], tw, thh);
+        let [x, y] = window_centre(coarse[i], tw, thh, r as usize, snap);
         (y, x, i)
     });
     let order = &order[..];
@@ -730,7 +745,7 @@ pub fn refine<E: Elem>(
         for &i in &order[i0..i1] {
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
-            let [cx, cy] = window_centre(coarse[i], tw, thh);
+            let [cx, cy] = window_centre(coarse[i], tw, thh, r as usize, snap);
             // The target's inverse norms and the query's.
             let by_norm = inv.map(|v| (v, inv_norm(kern, desc)));
             // (rank, dot, pixel)

@@ -9,7 +9,8 @@ use image::DynamicImage;
 use sam_spec::Spec;
 
 use super::preprocess::{prepare, prepare_refinement, ImageError, Prepared};
-use crate::engine::{BatchMatches, Candidate, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
+use crate::engine::ops::top_cells_into;
+use crate::engine::{cell_centre, BatchMatches, Candidate, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
 use crate::kernels::Elem;
 use crate::weights::{SplitMix, Weights, WeightsError};
 
@@ -27,6 +28,8 @@ pub enum MatchError {
     NoDefaultModel,
     #[error("grid stride must be at least 1")]
     Stride,
+    #[error("the correspondence maps of {queries} queries x {cells} target cells ({bytes} bytes), averaged over batch contexts, do not fit in memory: fewer queries, smaller images, or one context")]
+    MapsTooLarge { queries: usize, cells: usize, bytes: usize },
 }
 
 /// One correspondence.
@@ -74,6 +77,12 @@ pub struct MatchOptions {
     /// 0.342, 128: 0.479 / 0.384 (random context hurts once enough real queries are
     /// there); 256: 0.515. 0 never fills.
     pub fill_below: usize,
+    /// Batch contexts each query's correspondence map is averaged over (None: the spec's
+    /// `head.contexts`; 0 or 1: the paper's single shuffle). Each costs one more run of the
+    /// latent stack over every query. With 4 (and `refinement.rank_scale` 1.5,
+    /// `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched with
+    /// themselves (`models/README.md`, session 34).
+    pub contexts: Option<usize>,
     /// With several refinement candidates: a query takes the candidate most of its
     /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
     /// queries none of whose candidates matches back, by their mutual neighbours' votes;
@@ -105,6 +114,7 @@ impl Default for MatchOptions {
             mutual_px: 5.0,
             shuffle_seed: 0,
             fill_below: 48,
+            contexts: None,
             neighbour_support: true,
             #[cfg(feature = "geometry")]
             prewarp: true,
@@ -128,6 +138,9 @@ pub struct Matcher<E: Elem = f32> {
     /// The slots this pass matches from and to.
     slots: [usize; 2],
     out: BatchMatches,
+    /// The mean correspondence maps of a pass's queries, then one batch's maps (with
+    /// several contexts).
+    maps: Vec<f32>,
 }
 
 /// Which images of a pass are the pair's own, already encoded by its first pass: the
@@ -143,7 +156,7 @@ impl<E: Elem> Matcher<E> {
     pub fn new(spec: &Spec, weights: &Weights, opts: MatchOptions) -> Result<Matcher<E>, MatchError> {
         let engine = Engine::new(spec, weights, &opts.engine)?;
         let ws = engine.workspace();
-        Ok(Matcher { engine, opts, ws, enc: Default::default(), slots: [0, 1], out: BatchMatches::default() })
+        Ok(Matcher { engine, opts, ws, enc: Default::default(), slots: [0, 1], out: BatchMatches::default(), maps: Vec::new() })
     }
 
     /// From safetensors bytes (a file's contents or `include_bytes!`).
@@ -368,12 +381,12 @@ impl<E: Elem> Matcher<E> {
     /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
     /// Every query's refinement candidates, `per` each in turn, best first.
     fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<(usize, Vec<Candidate>), MatchError> {
-        let l = self.engine.spec().latent.queries;
-        let mut order: Vec<usize> = (0..queries.len()).collect();
-        let mut rng = SplitMix::new(self.opts.shuffle_seed);
-        for i in (1..order.len()).rev() {
-            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        let contexts = self.opts.contexts.unwrap_or(self.engine.spec().head.contexts);
+        if contexts > 1 && !queries.is_empty() {
+            return self.run_averaged(queries, reverse, contexts);
         }
+        let l = self.engine.spec().latent.queries;
+        let order = shuffled(queries.len(), self.opts.shuffle_seed);
         // Every batch's candidates (of its own queries, not the context filling it), in
         // the shuffled order, refined together at the end: one sweep over the target's
         // features instead of one a batch (the same bits, a third of the time).
@@ -381,16 +394,9 @@ impl<E: Elem> Matcher<E> {
         let mut gathered = Vec::with_capacity(queries.len());
         let mut batch = Vec::with_capacity(l);
         for chunk in order.chunks(l) {
-            batch.clear();
-            batch.extend(chunk.iter().map(|&i| queries[i]));
             let [a, b] = self.enc.get_disjoint_mut(self.slots).expect("two slots");
             let (s, t) = if reverse { (&*b, a) } else { (&*a, b) };
-            if batch.len() < self.opts.fill_below.min(l) {
-                let mut r = SplitMix::new(self.opts.shuffle_seed ^ 0xC0_47E7);
-                while batch.len() < l {
-                    batch.push([(r.next_u64() % s.width as u64) as usize, (r.next_u64() % s.height as u64) as usize]);
-                }
-            }
+            fill_batch(&mut batch, chunk, queries, &self.opts, l, s);
             self.engine.match_batch_unrefined(&mut self.ws, s, t, &batch, &mut self.out, None)?;
             all.extend_from(&self.out, chunk.len());
             gathered.extend_from_slice(&batch[..chunk.len()]);
@@ -407,6 +413,86 @@ impl<E: Elem> Matcher<E> {
             res[i * per..(i + 1) * per].copy_from_slice(&all.candidates[k * per..(k + 1) * per]);
         }
         Ok((per, res))
+    }
+
+    /// [`run`](Self::run) with each query's correspondence map the mean of its maps in
+    /// `contexts` shuffles (`head.contexts`; shuffle k seeded `shuffle_seed + k ·
+    /// 0x9E3779B9`, the first `run`'s own), its candidates the mean map's best cells. The
+    /// mean maps of every query are kept (queries × target cells): an error, not an abort,
+    /// where they do not fit in memory.
+    fn run_averaged(&mut self, queries: &[[usize; 2]], reverse: bool, contexts: usize) -> Result<(usize, Vec<Candidate>), MatchError> {
+        let spec = self.engine.spec();
+        let l = spec.latent.queries;
+        let kc = if spec.refinement.enabled { spec.refinement.candidates.max(1) } else { 1 };
+        let (t, (gh, gw)) = {
+            let [a, b] = self.slots.map(|i| &self.enc[i]);
+            let tg = if reverse { a } else { b };
+            (tg.tokens_len(), tg.grid())
+        };
+        let n = queries.len();
+        let need = n * t + l * t;
+        self.maps.clear();
+        self.maps.try_reserve_exact(need).map_err(|_| MatchError::MapsTooLarge { queries: n, cells: t, bytes: need * 4 })?;
+        self.maps.resize(need, 0.0);
+        let (mean, batch_maps) = self.maps.split_at_mut(n * t);
+        let mut batch = Vec::with_capacity(l);
+        for k in 0..contexts {
+            let order = shuffled(n, self.opts.shuffle_seed.wrapping_add(0x9E37_79B9 * k as u64));
+            for chunk in order.chunks(l) {
+                let [a, b] = self.enc.get_disjoint_mut(self.slots).expect("two slots");
+                let (s, tg) = if reverse { (&*b, a) } else { (&*a, b) };
+                fill_batch(&mut batch, chunk, queries, &self.opts, l, s);
+                let bm = &mut batch_maps[..batch.len() * t];
+                self.engine.match_batch_unrefined(&mut self.ws, s, tg, &batch, &mut self.out, Some(&mut *bm))?;
+                for (j, &i) in chunk.iter().enumerate() {
+                    for (a, m) in mean[i * t..(i + 1) * t].iter_mut().zip(&bm[j * t..(j + 1) * t]) {
+                        *a += m / contexts as f32;
+                    }
+                }
+            }
+        }
+        let mut all = BatchMatches::default();
+        let mut cells = [0usize; 8];
+        for row in mean.chunks_exact(t) {
+            let found = top_cells_into(row, gh, gw, kc, &mut cells[..kc]);
+            let c = cell_centre(cells[0] / gw, cells[0] % gw);
+            all.cells.push(cells[0]);
+            all.scores.push(row[cells[0]]);
+            all.coarse.push(c);
+            all.refined.push(c);
+            for &cell in &cells[..found] {
+                let c = cell_centre(cell / gw, cell % gw);
+                all.candidates.push(Candidate { cell, score: row[cell], coarse: c, refined: c });
+            }
+        }
+        all.per_query = kc;
+        let [a, b] = self.slots.map(|i| &self.enc[i]);
+        let (s, tg) = if reverse { (b, a) } else { (a, b) };
+        self.engine.refine_batch(&mut self.ws, s, tg, queries, &mut all)?;
+        Ok((kc, all.candidates))
+    }
+}
+
+/// `0..n` shuffled (Fisher-Yates) by `seed`: the order that batches the queries.
+fn shuffled(n: usize, seed: u64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = SplitMix::new(seed);
+    for i in (1..order.len()).rev() {
+        order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+    }
+    order
+}
+
+/// The batch of `chunk`'s queries, filled up to `l` with context queries at random
+/// source pixels when it holds fewer than `fill_below` (see [`MatchOptions::fill_below`]).
+fn fill_batch<E: Elem>(batch: &mut Vec<[usize; 2]>, chunk: &[usize], queries: &[[usize; 2]], opts: &MatchOptions, l: usize, source: &EncodedImage<E>) {
+    batch.clear();
+    batch.extend(chunk.iter().map(|&i| queries[i]));
+    if batch.len() < opts.fill_below.min(l) {
+        let mut r = SplitMix::new(opts.shuffle_seed ^ 0xC0_47E7);
+        while batch.len() < l {
+            batch.push([(r.next_u64() % source.width as u64) as usize, (r.next_u64() % source.height as u64) as usize]);
+        }
     }
 }
 

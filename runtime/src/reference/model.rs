@@ -216,6 +216,7 @@ pub struct Refiner {
     fpn: Fpn,
     scale: f64,
     argmax: WindowArgmax,
+    snap: usize,
 }
 
 /// Masked scores: far below any real score, finite so that softmax stays defined.
@@ -230,6 +231,7 @@ impl Refiner {
             fpn: Fpn::new(vb.pp("fpn"), cnn_spec, r.fpn_channels, r.fpn_upsample)?,
             scale: r.scale,
             argmax: r.argmax,
+            snap: r.edge_snap,
         })
     }
 
@@ -260,7 +262,7 @@ impl Refiner {
         let mut idx = Vec::with_capacity(queries.len() * ww);
         let mut mask = Vec::with_capacity(queries.len() * ww);
         for &c in coarse {
-            let [cx, cy] = window_centre(c, w, h);
+            let [cx, cy] = window_centre(c, w, h, r as usize, self.snap);
             for dy in -r..=r {
                 for dx in -r..=r {
                     let (x, y) = (cx as isize + dx, cy as isize + dy);
@@ -295,7 +297,7 @@ impl Refiner {
             .iter()
             .zip(coarse)
             .map(|(&b, &c)| {
-                let [cx, cy] = window_centre(c, w, h);
+                let [cx, cy] = window_centre(c, w, h, r as usize, self.snap);
                 let (dy, dx) = ((b as usize / window) as isize - r, (b as usize % window) as isize - r);
                 [(cx as isize + dx) as f32, (cy as isize + dy) as f32]
             })
@@ -465,6 +467,9 @@ impl Sam {
                     }
                 }
                 let (m, rk, p, best) = r.refine(fs, ft, &q, &c, self.spec.refinement_window(tx.max(ty)))?;
+                // The window logits carry `refinement.scale`; the ranking weighs them by
+                // `rank_scale` (1 where it is absent: the same bits as before it existed).
+                let rw = (self.spec.refinement.rank_scale() / self.spec.refinement.scale) as f32;
                 let best: Vec<f32> = best.to_vec1()?;
                 // Per query, the candidates by map logit + window logit, highest first (a
                 // stable sort: the first on ties).
@@ -473,7 +478,7 @@ impl Sam {
                 for (i, cs) in cand.iter().enumerate() {
                     let mut js: Vec<usize> = (j0..j0 + cs.len()).collect();
                     if k > 1 {
-                        js.sort_by(|&a, &b| (rows[i][cs[b - j0]] + best[b]).total_cmp(&(rows[i][cs[a - j0]] + best[a])));
+                        js.sort_by(|&a, &b| (rows[i][cs[b - j0]] + rw * best[b]).total_cmp(&(rows[i][cs[a - j0]] + rw * best[a])));
                     }
                     pick.push(js[0] as u32);
                     ranked.push(js.iter().map(|&j| (cs[j - j0], [p[j][0] / tx, p[j][1] / ty])).collect());
