@@ -252,9 +252,9 @@ pub struct Refinement {
     /// where it ranks the candidates against their map logits (absent: `scale`).
     #[serde(default)]
     pub rank_scale: Option<f64>,
-    /// A window that stops at most this many pixels short of an image edge is moved onto
-    /// it, the same size (absent: 0, never): a match at the edge is otherwise out of reach
-    /// of a window centred on the cell beside the edge's.
+    /// A window that stops at most this many pixels (of the refinement's features) short of
+    /// an image edge is moved onto it, the same size (absent: 0, never): a match at the
+    /// edge is otherwise out of reach of a window centred on the cell beside the edge's.
     #[serde(default)]
     pub edge_snap: usize,
 }
