@@ -211,6 +211,36 @@ impl<E: Elem> Workspace<E> {
     }
 }
 
+/// Each query's candidate cells, ranked by map logit until refined, appended to `out`
+/// (`per_query` set): its map's `kc` best cells, none beside another (queries in
+/// parallel, a scan of the whole map each), or without maps its argmax cell, `out.cells`.
+fn push_candidates(th: &Threads, maps: Option<&[f32]>, t: usize, (gh, gw): (usize, usize), kc: usize, cand: &mut Vec<usize>, out: &mut BatchMatches) {
+    cand.clear();
+    match maps {
+        Some(mp) => {
+            let lq = mp.len() / t;
+            cand.resize(lq * kc, 0);
+            let cp = SyncPtr::new(cand);
+            th.run(lq, &|i, _| {
+                // SAFETY: task i writes query i's slots only.
+                let n = ops::top_cells_into(&mp[i * t..(i + 1) * t], gh, gw, kc, unsafe { cp.slice(i * kc, kc) });
+                debug_assert_eq!(n, kc, "the spec's grid rule ensures k candidates");
+            });
+        }
+        None => cand.extend(out.cells.iter().copied()),
+    }
+    let per = if maps.is_some() { kc } else { 1 };
+    for (j, &cell) in cand.iter().enumerate() {
+        let score = match maps {
+            Some(mp) => mp[(j / per) * t + cell],
+            None => out.scores[j],
+        };
+        let c = cell_centre(cell / gw, cell % gw);
+        out.candidates.push(Candidate { cell, score, coarse: c, refined: c });
+    }
+    out.per_query = per;
+}
+
 /// The matches of one batch, in query order. Capacity is reused across batches.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct BatchMatches {
@@ -784,33 +814,28 @@ impl<E: Elem> Engine<E> {
             out.scores.push(score);
             out.coarse.push(cell_centre(cell / tgw, cell % tgw));
         }
-        // The map's candidate cells, ranked by map logit until refined.
-        let (gh, gw) = target.grid();
-        ws.cand.clear();
-        match maps.as_deref() {
-            Some(mp) if kc > 1 => {
-                // Queries in parallel (a scan of the whole map each).
-                ws.cand.resize(lq * kc, 0);
-                let cp = SyncPtr::new(&mut ws.cand);
-                th.run(lq, &|i, _| {
-                    // SAFETY: task i writes query i's slots only.
-                    let n = ops::top_cells_into(&mp[i * t..(i + 1) * t], gh, gw, kc, unsafe { cp.slice(i * kc, kc) });
-                    debug_assert_eq!(n, kc, "the spec's grid rule ensures k candidates");
-                });
-            }
-            _ => ws.cand.extend(out.cells.iter().copied()),
-        }
-        let per = ws.cand.len() / lq;
-        let mp = maps.as_deref().unwrap_or(&[]);
-        for (j, &cell) in ws.cand.iter().enumerate() {
-            let score = if per > 1 { mp[(j / per) * t + cell] } else { out.scores[j / per] };
-            let c = cell_centre(cell / gw, cell % gw);
-            out.candidates.push(Candidate { cell, score, coarse: c, refined: c });
-        }
+        let maps = maps.as_deref().filter(|_| kc > 1).map(|m| &m[..lq * t]);
+        push_candidates(th, maps, t, target.grid(), kc, &mut ws.cand, out);
         out.refined.extend_from_slice(&out.coarse);
-        out.per_query = per;
         ws.maps = own;
         Ok(())
+    }
+
+    /// `out` as [`match_batch_unrefined`](Self::match_batch_unrefined) would leave it for
+    /// [`refine_batch`](Self::refine_batch) had its queries' maps (`maps`, one row of the
+    /// target's cells a query) been these, made by the caller: the matcher's maps averaged
+    /// over batch contexts. Each query's match is its map's best cell.
+    pub fn candidates_from_maps(&self, ws: &mut Workspace<E>, target: &EncodedImage<E>, maps: &[f32], out: &mut BatchMatches) {
+        let t = target.tokens_len();
+        let kc = if self.model.refinement.is_some() { self.spec.refinement.candidates.max(1) } else { 1 };
+        out.clear();
+        push_candidates(&self.th, Some(maps), t, target.grid(), kc, &mut ws.cand, out);
+        for c in out.candidates.iter().step_by(kc) {
+            out.cells.push(c.cell);
+            out.scores.push(c.score);
+            out.coarse.push(c.coarse);
+        }
+        out.refined.extend_from_slice(&out.coarse);
     }
 
     /// Refines `out`'s candidates as [`match_batch_unrefined`](Self::match_batch_unrefined)

@@ -9,8 +9,7 @@ use image::DynamicImage;
 use sam_spec::Spec;
 
 use super::preprocess::{prepare, prepare_refinement, ImageError, Prepared};
-use crate::engine::ops::top_cells_into;
-use crate::engine::{cell_centre, BatchMatches, Candidate, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
+use crate::engine::{BatchMatches, Candidate, EncodedImage, Engine, EngineError, EngineOptions, Workspace};
 use crate::kernels::Elem;
 use crate::weights::{SplitMix, Weights, WeightsError};
 
@@ -421,14 +420,10 @@ impl<E: Elem> Matcher<E> {
     /// mean maps of every query are kept (queries × target cells): an error, not an abort,
     /// where they do not fit in memory.
     fn run_averaged(&mut self, queries: &[[usize; 2]], reverse: bool, contexts: usize) -> Result<(usize, Vec<Candidate>), MatchError> {
-        let spec = self.engine.spec();
-        let l = spec.latent.queries;
-        let kc = if spec.refinement.enabled { spec.refinement.candidates.max(1) } else { 1 };
-        let (t, (gh, gw)) = {
-            let [a, b] = self.slots.map(|i| &self.enc[i]);
-            let tg = if reverse { a } else { b };
-            (tg.tokens_len(), tg.grid())
-        };
+        let l = self.engine.spec().latent.queries;
+        // The target's slot: the source's with the roles swapped.
+        let target = self.slots[usize::from(!reverse)];
+        let t = self.enc[target].tokens_len();
         let n = queries.len();
         let need = n * t + l * t;
         self.maps.clear();
@@ -452,24 +447,11 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let mut all = BatchMatches::default();
-        let mut cells = [0usize; 8];
-        for row in mean.chunks_exact(t) {
-            let found = top_cells_into(row, gh, gw, kc, &mut cells[..kc]);
-            let c = cell_centre(cells[0] / gw, cells[0] % gw);
-            all.cells.push(cells[0]);
-            all.scores.push(row[cells[0]]);
-            all.coarse.push(c);
-            all.refined.push(c);
-            for &cell in &cells[..found] {
-                let c = cell_centre(cell / gw, cell % gw);
-                all.candidates.push(Candidate { cell, score: row[cell], coarse: c, refined: c });
-            }
-        }
-        all.per_query = kc;
+        self.engine.candidates_from_maps(&mut self.ws, &self.enc[target], mean, &mut all);
         let [a, b] = self.slots.map(|i| &self.enc[i]);
         let (s, tg) = if reverse { (b, a) } else { (a, b) };
         self.engine.refine_batch(&mut self.ws, s, tg, queries, &mut all)?;
-        Ok((kc, all.candidates))
+        Ok((all.per_query, all.candidates))
     }
 }
 
