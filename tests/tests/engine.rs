@@ -277,6 +277,16 @@ fn reranked_candidates_match_the_reference() {
             let mut again = BatchMatches::default();
             eng.match_batch(&mut ws, &es, &mut et, &q, &mut again, Some(&mut maps)).unwrap();
             assert_eq!(again, out);
+            // The same maps handed back as a caller's own (the matcher's averaged ones):
+            // refined, the same matches.
+            let mut from = BatchMatches::default();
+            eng.candidates_from_maps(&mut ws, &et, &maps, &mut from).unwrap();
+            assert_eq!((from.per_query, from.cells.len(), from.candidates.len()), (5, q.len(), 5 * q.len()));
+            eng.refine_batch(&mut ws, &es, &et, &q, &mut from).unwrap();
+            assert_eq!(from, out);
+            let e = eng.candidates_from_maps(&mut ws, &et, &maps[1..], &mut from).unwrap_err();
+            assert!(e.to_string().contains("are not rows of the target's"), "{e}");
+            assert!(eng.candidates_from_maps(&mut ws, &EncodedImage::default(), &maps, &mut from).is_err(), "a target not encoded");
             // Two batches' candidates refined in one call (as the matcher does): the same
             // bits as each batch refined on its own.
             let (mut each, mut gathered, mut b) = (BatchMatches::default(), BatchMatches::default(), BatchMatches::default());

@@ -44,6 +44,8 @@ pub enum EngineError {
     NotRefined,
     #[error("candidates do not fit their queries: {queries} queries, {per} candidates each (1 to 7), {cells} matches and {candidates} candidates given (each batch's as `match_batch_unrefined` left them)")]
     Candidates { queries: usize, per: usize, cells: usize, candidates: usize },
+    #[error("maps of {len} values are not rows of the target's {cells} cells (an encoded target, one row a query)")]
+    Maps { len: usize, cells: usize },
 }
 
 /// The most refinement candidates a query has (the spec allows 1 to 7).
@@ -825,8 +827,11 @@ impl<E: Elem> Engine<E> {
     /// [`refine_batch`](Self::refine_batch) had its queries' maps (`maps`, one row of the
     /// target's cells a query) been these, made by the caller: the matcher's maps averaged
     /// over batch contexts. Each query's match is its map's best cell.
-    pub fn candidates_from_maps(&self, ws: &mut Workspace<E>, target: &EncodedImage<E>, maps: &[f32], out: &mut BatchMatches) {
+    pub fn candidates_from_maps(&self, ws: &mut Workspace<E>, target: &EncodedImage<E>, maps: &[f32], out: &mut BatchMatches) -> Result<(), EngineError> {
         let t = target.tokens_len();
+        if t == 0 || maps.len() % t != 0 {
+            return Err(EngineError::Maps { len: maps.len(), cells: t });
+        }
         let kc = if self.model.refinement.is_some() { self.spec.refinement.candidates.max(1) } else { 1 };
         out.clear();
         push_candidates(&self.th, Some(maps), t, target.grid(), kc, &mut ws.cand, out);
@@ -836,6 +841,7 @@ impl<E: Elem> Engine<E> {
             out.coarse.push(c.coarse);
         }
         out.refined.extend_from_slice(&out.coarse);
+        Ok(())
     }
 
     /// Refines `out`'s candidates as [`match_batch_unrefined`](Self::match_batch_unrefined)

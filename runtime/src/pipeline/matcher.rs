@@ -447,7 +447,7 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let mut all = BatchMatches::default();
-        self.engine.candidates_from_maps(&mut self.ws, &self.enc[target], mean, &mut all);
+        self.engine.candidates_from_maps(&mut self.ws, &self.enc[target], mean, &mut all)?;
         let [a, b] = self.slots.map(|i| &self.enc[i]);
         let (s, tg) = if reverse { (b, a) } else { (a, b) };
         self.engine.refine_batch(&mut self.ws, s, tg, queries, &mut all)?;
