@@ -206,13 +206,14 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// graf's 1280 (`models/README.md`, session 30: the one left, (740, 560), matches its own
 /// pixel, but its back-match, in another batch, ranks another point of the line it lies
 /// on first: session 32), so this pins 99 in 100, and the kept ones right. The same weights
-/// keep every match of graf and boat (session 34's candidate C4, not yet the default) with
-/// each query's map the mean over four batch contexts (`head.contexts`: a back-match then
-/// replays its forward match instead of a coin flip that its batch decides), the windows
-/// ranked mostly by their max-norm score (`refinement.rank_scale` 1.5), and windows 1 or 2
-/// pixels short of an edge moved onto it (`refinement.edge_snap`, which the first column's
-/// queries need). The paper's dot argmax on the shipped weights keeps 1166 (a neighbour
-/// whose feature is larger along the query's wins the window): nine in ten.
+/// keep every match of graf and boat (session 34's candidate C4, not the default: its
+/// homography AUC is lower, session 35) with each query's map the mean over four batch
+/// contexts (`head.contexts`: a back-match then replays its forward match instead of a
+/// coin flip that its batch decides), the windows ranked mostly by their max-norm score
+/// (`refinement.rank_scale` 1.5), and windows 1 or 2 pixels short of an edge moved onto it
+/// (`refinement.edge_snap`, which the first column's queries need). The paper's dot argmax
+/// on the shipped weights keeps 1166 (a neighbour whose feature is larger along the
+/// query's wins the window): nine in ten.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};

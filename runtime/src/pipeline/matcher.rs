@@ -80,7 +80,8 @@ pub struct MatchOptions {
     /// `head.contexts`; 0 or 1: the paper's single shuffle). Each costs one more run of the
     /// latent stack over every query. With 4 (and `refinement.rank_scale` 1.5,
     /// `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched with
-    /// themselves (`models/README.md`, session 34).
+    /// themselves (`models/README.md`, session 34), but fits homographies worse (session
+    /// 35's 12-pair AUC@10 0.275 against the default's 0.287).
     pub contexts: Option<usize>,
     /// With several refinement candidates: a query takes the candidate most of its
     /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
