@@ -285,8 +285,12 @@ fn reranked_candidates_match_the_reference() {
             eng.refine_batch(&mut ws, &es, &et, &q, &mut from).unwrap();
             assert_eq!(from, out);
             let e = eng.candidates_from_maps(&mut ws, &et, &maps[1..], &mut from).unwrap_err();
-            assert!(e.to_string().contains("are not rows of the target's"), "{e}");
-            assert!(eng.candidates_from_maps(&mut ws, &EncodedImage::default(), &maps, &mut from).is_err(), "a target not encoded");
+            assert!(e.to_string().contains("not whole rows of the target's"), "{e}");
+            let e = eng.candidates_from_maps(&mut ws, &EncodedImage::default(), &maps, &mut from).unwrap_err();
+            assert!(e.to_string().contains("the target is not encoded"), "{e}");
+            // Maps too short for the batch: an error, not a write past their end.
+            let e = eng.match_batch(&mut ws, &es, &mut et, &q, &mut again, Some(&mut maps[1..])).unwrap_err();
+            assert!(e.to_string().contains(&format!("{} queries need {}", q.len(), q.len() * et.tokens_len())), "{e}");
             // Two batches' candidates refined in one call (as the matcher does): the same
             // bits as each batch refined on its own.
             let (mut each, mut gathered, mut b) = (BatchMatches::default(), BatchMatches::default(), BatchMatches::default());

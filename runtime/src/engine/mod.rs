@@ -44,8 +44,8 @@ pub enum EngineError {
     NotRefined,
     #[error("candidates do not fit their queries: {queries} queries, {per} candidates each (1 to 7), {cells} matches and {candidates} candidates given (each batch's as `match_batch_unrefined` left them)")]
     Candidates { queries: usize, per: usize, cells: usize, candidates: usize },
-    #[error("maps of {len} values are not rows of the target's {cells} cells (an encoded target, one row a query)")]
-    Maps { len: usize, cells: usize },
+    #[error("correspondence maps of {len} values: {why}")]
+    Maps { len: usize, why: String },
 }
 
 /// The most refinement candidates a query has (the spec allows 1 to 7).
@@ -714,6 +714,13 @@ impl<E: Elem> Engine<E> {
         if self.model.refinement.is_some() && (source.refine_width == 0 || target.refine_width == 0) {
             return Err(EngineError::NotRefined);
         }
+        // (The kernel writes the maps' rows unchecked.)
+        if let Some(mp) = &maps {
+            let t = target.tokens_len();
+            if mp.len() < lq * t {
+                return Err(EngineError::Maps { len: mp.len(), why: format!("{lq} queries need {} ({t} target cells each)", lq * t) });
+            }
+        }
         self.prepare_target(ws, target);
         let (k, th) = (&self.kern, &self.th);
         let (d, heads, eps) = (s.d_model(), s.latent.heads, s.latent.norm_eps as f32);
@@ -830,7 +837,8 @@ impl<E: Elem> Engine<E> {
     pub fn candidates_from_maps(&self, ws: &mut Workspace<E>, target: &EncodedImage<E>, maps: &[f32], out: &mut BatchMatches) -> Result<(), EngineError> {
         let t = target.tokens_len();
         if t == 0 || maps.len() % t != 0 {
-            return Err(EngineError::Maps { len: maps.len(), cells: t });
+            let why = if t == 0 { "the target is not encoded".to_string() } else { format!("not whole rows of the target's {t} cells") };
+            return Err(EngineError::Maps { len: maps.len(), why });
         }
         let kc = if self.model.refinement.is_some() { self.spec.refinement.candidates.max(1) } else { 1 };
         out.clear();

@@ -459,6 +459,9 @@ pub fn correlate_argmax<P: Elem>(
     scratch: &PerThread<AttnScratch>,
 ) {
     let t = hp.n;
+    // The tasks below write through raw pointers: short buffers are a bug, not a write
+    // past their end.
+    assert!(best.len() >= lq && maps.as_ref().is_none_or(|m| m.len() >= lq * t), "correlate_argmax: buffers too short for {lq} x {t}");
     let blocks = lq.div_ceil(BQ);
     // One task per thread, each a run of query blocks, column tile outer: a tile of the
     // target's panels (BK × d) serves all of a task's blocks while it is in cache, instead
