@@ -29,6 +29,9 @@ pub const PIX: usize = 64;
 /// `y[m × n] = x[m × k] · Wᵀ + b` (stride `ldx` / `ldy`).
 #[allow(clippy::too_many_arguments)]
 pub fn linear<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, th: &Threads, lin: &Linear<W>, x: &[X], ldx: usize, m: usize, y: &mut [Y], ldy: usize, stage: &Stage) {
+    // (Here and below: the tasks write through raw pointers, so a short output is
+    // refused before, not written past.)
+    assert!(m == 0 || y.len() >= (m - 1) * ldy + lin.n, "linear: output too short for {m} rows");
     let yp = SyncPtr::new(y);
     let ylen = y.len();
     th.run(m.div_ceil(ROWS), &|t, slot| {
@@ -81,6 +84,7 @@ pub fn slinear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, s: &SLinear<W>, x
 }
 
 pub fn slinear<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, th: &Threads, s: &SLinear<W>, x: &[X], m: usize, y: &mut [Y], stage: &Stage) {
+    assert!(y.len() >= m * s.out, "slinear: output too short for {m} rows");
     let yp = SyncPtr::new(y);
     th.run(m.div_ceil(ROWS), &|t, slot| {
         let (r0, r1) = (t * ROWS, ((t + 1) * ROWS).min(m));
@@ -132,6 +136,7 @@ pub fn pack_heads<T: Copy + Default + Send + Sync>(
 ) {
     let (dh, nr) = (d / heads, kern.gemm.nr);
     let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
+    assert!(kp.len() >= heads * klen && vp.len() >= heads * vlen, "pack_heads: packings too short for {nk} keys");
     let (kptr, vptr) = (SyncPtr::new(kp), SyncPtr::new(vp));
     th.run(2 * heads, &|t, _| {
         let h = t / 2;
@@ -242,6 +247,7 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
 ) {
     let (dh, nr) = (head_dim.get(), kern.gemm.nr);
     assert_eq!(dh * heads, d, "head width");
+    assert!(out.len() >= nq * d, "attention: output too short for {nq} queries");
     let (klen, vlen) = (packed_len(dh, nk, nr), packed_len(nk, dh, nr));
     let groups = nq.div_ceil(BQ * GQ);
     let optr = SyncPtr::new(out);
@@ -337,6 +343,7 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
     let segs = wo.div_ceil(PIX);
     // The spec's generated GEMMs for a gathered window and a kernel row read in place.
     let (gemm_win, gemm_row) = ((kern.conv_gemm)(k, kern.gemm), (kern.conv_gemm)(kg, kern.gemm));
+    assert!(y.len() >= ho * wo * cout, "conv: output too short for {ho}x{wo}x{cout}");
     let yp = SyncPtr::new(y);
     th.run(ho * segs, &|t, slot| {
         let (oy, x0) = (t / segs, (t % segs) * PIX);
@@ -459,8 +466,6 @@ pub fn correlate_argmax<P: Elem>(
     scratch: &PerThread<AttnScratch>,
 ) {
     let t = hp.n;
-    // The tasks below write through raw pointers: short buffers are a bug, not a write
-    // past their end.
     assert!(best.len() >= lq && maps.as_ref().is_none_or(|m| m.len() >= lq * t), "correlate_argmax: buffers too short for {lq} x {t}");
     let blocks = lq.div_ceil(BQ);
     // One task per thread, each a run of query blocks, column tile outer: a tile of the
@@ -531,6 +536,7 @@ pub fn bilinear_taps(o: usize, s: usize, n: usize) -> (usize, usize, f32) {
 /// pixels at a time).
 #[allow(clippy::too_many_arguments)]
 pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, mode: Upsample, stage: &Stage) {
+    assert!(dst.len() >= h * w * c, "add_upsampled: destination too short for {h}x{w}x{c}");
     if mode == Upsample::Bilinear && s > 1 {
         return add_bilinear(kern, th, dst, h, w, c, src, s, stage);
     }
