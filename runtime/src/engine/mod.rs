@@ -805,7 +805,7 @@ impl<E: Elem> Engine<E> {
         }
         let hp = Panels::new(&ws.hp, d, t, nr);
         // Re-ranking the map's top cells by their refinement needs the maps themselves.
-        let kc = if self.model.refinement.is_some() { s.refinement.candidates.max(1) } else { 1 };
+        let kc = self.candidates_per_query();
         let mut own = std::mem::take(&mut ws.maps);
         let mut maps: Option<&mut [f32]> = match maps {
             Some(m) => Some(m),
@@ -830,6 +830,11 @@ impl<E: Elem> Engine<E> {
         Ok(())
     }
 
+    /// Map cells each query keeps as refinement candidates (one without refinement).
+    fn candidates_per_query(&self) -> usize {
+        if self.model.refinement.is_some() { self.spec.refinement.candidates.max(1) } else { 1 }
+    }
+
     /// `out` as [`match_batch_unrefined`](Self::match_batch_unrefined) would leave it for
     /// [`refine_batch`](Self::refine_batch) had its queries' maps (`maps`, one row of the
     /// target's cells a query) been these, made by the caller: the matcher's maps averaged
@@ -840,7 +845,7 @@ impl<E: Elem> Engine<E> {
             let why = if t == 0 { "the target is not encoded".to_string() } else { format!("not whole rows of the target's {t} cells") };
             return Err(EngineError::Maps { len: maps.len(), why });
         }
-        let kc = if self.model.refinement.is_some() { self.spec.refinement.candidates.max(1) } else { 1 };
+        let kc = self.candidates_per_query();
         out.clear();
         push_candidates(&self.th, Some(maps), t, target.grid(), kc, &mut ws.cand, out);
         for c in out.candidates.iter().step_by(kc) {

@@ -618,13 +618,11 @@ fn add_bilinear<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, 
 pub fn window_centre(coarse: [f32; 2], w: usize, h: usize, r: usize, snap: usize) -> [usize; 2] {
     let c = |v: f32, n: usize| {
         let c = ((v + 0.5).floor().max(0.0) as usize).min(n - 1);
-        let (ci, ri, ni, sn) = (c as isize, r as isize, n as isize, snap as isize);
-        if (1..=sn).contains(&(ci - ri)) {
-            r
-        } else if (1..=sn).contains(&(ni - 1 - ci - ri)) && ni - 1 - ri >= 0 {
-            (ni - 1 - ri) as usize
-        } else {
-            c
+        // The pixels between the window and each edge.
+        match (c.checked_sub(r), (n - 1).checked_sub(c + r)) {
+            (Some(gap), _) if (1..=snap).contains(&gap) => r,
+            (_, Some(gap)) if (1..=snap).contains(&gap) => n - 1 - r,
+            _ => c,
         }
     };
     [c(coarse[0], w), c(coarse[1], h)]
