@@ -206,28 +206,31 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// graf's 1280 (`models/README.md`, session 30: the one left, (740, 560), matches its own
 /// pixel, but its back-match, in another batch, ranks another point of the line it lies
 /// on first: session 32), so this pins 99 in 100, and the kept ones right. The same weights
-/// keep every match of graf and boat (session 34's candidate C4, not the default: its
-/// homography AUC is lower, session 35) with each query's map the mean over four batch
-/// contexts (`head.contexts`: a back-match then replays its forward match instead of a
-/// coin flip that its batch decides), the windows ranked mostly by their max-norm score
-/// (`refinement.rank_scale` 1.5), and windows 1 or 2 pixels short of an edge moved onto it
-/// (`refinement.edge_snap`, which the first column's queries need). The paper's dot argmax
-/// on the shipped weights keeps 1166 (a neighbour whose feature is larger along the
-/// query's wins the window): nine in ten.
+/// keep every match of graf and boat with the windows ranked mostly by their max-norm score
+/// (`refinement.rank_scale` 1.5) and windows 1 or 2 pixels short of an edge moved onto it
+/// (`refinement.edge_snap`, which the first column's queries need), either with each
+/// query's map the mean over four batch contexts (`head.contexts`, session 34's C4) or
+/// with the queries the first check rejects checked again over two
+/// (`MatchOptions::retry_contexts`, session 36's RT3); a back-match then replays its
+/// forward match instead of a coin flip that its batch decides. Neither is the default:
+/// both fit homographies worse (sessions 35-36). The paper's dot argmax on the shipped
+/// weights keeps 1166 (a neighbour whose feature is larger along the query's wins the
+/// window): nine in ten.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
     use sam_spec::WindowArgmax;
-    let opts = |contexts| MatchOptions { mutual: true, contexts, ..Default::default() };
+    let opts = |contexts, retry_contexts| MatchOptions { mutual: true, contexts, retry_contexts, ..Default::default() };
     let (spec, bytes) = default_model().unwrap();
     assert_eq!(spec.refinement.argmax, WindowArgmax::MaxNorm);
     let mut dot = spec.clone();
     dot.refinement.argmax = WindowArgmax::Dot;
-    let mut c4 = spec.clone();
-    (c4.refinement.rank_scale, c4.refinement.edge_snap) = (Some(1.5), 2);
-    let runs = [("graf", Matcher::<f32>::embedded(opts(None)).unwrap(), 99), ("graf", Matcher::from_bytes(&dot, bytes, opts(None)).unwrap(), 90)];
-    let c4_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c4, bytes, opts(Some(4))).unwrap(), 100));
-    for (pair, mut m, floor) in runs.into_iter().chain(c4_runs) {
+    let mut c1 = spec.clone();
+    (c1.refinement.rank_scale, c1.refinement.edge_snap) = (Some(1.5), 2);
+    let runs = [("graf", Matcher::<f32>::embedded(opts(None, 0)).unwrap(), 99), ("graf", Matcher::from_bytes(&dot, bytes, opts(None, 0)).unwrap(), 90)];
+    let c4_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(Some(4), 0)).unwrap(), 100));
+    let rt3_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(None, 2)).unwrap(), 100));
+    for (pair, mut m, floor) in runs.into_iter().chain(c4_runs).chain(rt3_runs) {
         let src = load_image(common::data_dir().join(format!("homography/{pair}/1.png"))).unwrap();
         let res = m.match_grid(&src, &src, 8).unwrap();
         let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
@@ -237,6 +240,26 @@ fn mutual_check_on_a_pair_matched_with_itself() {
         assert!(kept.len() * 100 >= res.matches.len() * floor, "{pair}: {} of {} kept, lost {lost:?}", kept.len(), res.matches.len());
         assert!(right * 100 >= kept.len() * 98, "{pair}: {right} of {} kept within 5 px", kept.len());
     }
+}
+
+/// The second check (`MatchOptions::retry_contexts`) only touches what the first check
+/// rejected: on a real pair, one pass (no prewarp), every match the first check keeps is
+/// the same with the second, and the second keeps more.
+#[test]
+fn the_second_check_moves_only_rejected_matches() {
+    use sam_runtime::pipeline::{MatchOptions, Matcher};
+    let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
+    let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let with = |retry_contexts| Matcher::<f32>::embedded(MatchOptions { mutual: true, prewarp: false, retry_contexts, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
+    let (one, two) = (with(0), with(2));
+    let kept = |r: &sam_runtime::pipeline::Matches| r.matches.iter().filter(|m| m.mutual == Some(true)).count();
+    for (a, b) in one.matches.iter().zip(&two.matches) {
+        if a.mutual == Some(true) {
+            assert_eq!(a, b);
+        }
+    }
+    eprintln!("kept {} of {} with one check, {} with two", kept(&one), one.matches.len(), kept(&two));
+    assert!(kept(&two) > kept(&one), "{} with two checks against {} with one", kept(&two), kept(&one));
 }
 
 /// The matcher keeps a pair's encodings between its passes (the prewarp re-encodes only

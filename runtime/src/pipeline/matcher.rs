@@ -83,6 +83,22 @@ pub struct MatchOptions {
     /// themselves (`models/README.md`, session 34), but fits homographies worse (session
     /// 35's 12-pair AUC@10 0.275 against the default's 0.287).
     pub contexts: Option<usize>,
+    /// With the mutual check: the queries the first pass rejects are checked again with
+    /// each map the mean over this many batch contexts (0, the default: never). First a
+    /// rejected query's kept match is matched back alone: where that lands within
+    /// `mutual_px`, the match stays as it was, now mutual. Only a query that still fails is
+    /// matched again, forward and back, and takes its new candidates if that makes it
+    /// mutual. The retried queries fill whole batches, topped up to L with random queries
+    /// of the same pass as context; the prewarp's passes are not retried. On a pair matched
+    /// with itself a back-match is a coin flip that its batch decides for a query on a line
+    /// or at an edge, and the averaged check removes it: with 2 (and `refinement.rank_scale`
+    /// 1.5, `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched
+    /// with themselves, at a quarter more time on graf 1 -> 2 than one check, where
+    /// `contexts` 4 costs three to four times. Not the default: with those two spec lines
+    /// it fits homographies worse (12-pair AUC@10 0.276 against 0.287 over shuffle seeds
+    /// 0-2; MegaDepth MA@5 0.891 against 0.896 over seeds 0-11; `models/README.md`,
+    /// session 36).
+    pub retry_contexts: usize,
     /// With several refinement candidates: a query takes the candidate most of its
     /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
     /// queries none of whose candidates matches back, by their mutual neighbours' votes;
@@ -115,6 +131,7 @@ impl Default for MatchOptions {
             shuffle_seed: 0,
             fill_below: 48,
             contexts: None,
+            retry_contexts: 0,
             neighbour_support: true,
             #[cfg(feature = "geometry")]
             prewarp: true,
@@ -341,7 +358,7 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
-        let (per, fwd) = self.run(&net, false)?;
+        let (per, mut fwd) = self.run(&net, false)?;
         // Which candidate each query keeps: the best by logit, or with the mutual check the
         // best whose back-match lands within the tolerance (every candidate is matched
         // back, so `refinement.candidates = k` costs k times the back pass); then, with the
@@ -361,6 +378,9 @@ impl<E: Elem> Matcher<E> {
                     Some(j) => (j, Some(true)),
                     None => (0, Some(false)),
                 };
+            }
+            if self.opts.retry_contexts > 0 && pass == Pass::First {
+                self.retry_rejected(queries, &net, &back_q, &ps, &pt, per, &mut fwd, &mut pick)?;
             }
         }
         if self.opts.neighbour_support && per > 1 {
@@ -383,7 +403,7 @@ impl<E: Elem> Matcher<E> {
     fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<(usize, Vec<Candidate>), MatchError> {
         let contexts = self.opts.contexts.unwrap_or(self.engine.spec().head.contexts);
         if contexts > 1 && !queries.is_empty() {
-            return self.run_averaged(queries, reverse, contexts);
+            return self.run_averaged(queries, reverse, contexts, None);
         }
         let l = self.engine.spec().latent.queries;
         let order = shuffled(queries.len(), self.opts.shuffle_seed);
@@ -419,8 +439,9 @@ impl<E: Elem> Matcher<E> {
     /// `contexts` shuffles (`head.contexts`; shuffle k seeded `shuffle_seed + k ·
     /// 0x9E3779B9`, the first `run`'s own), its candidates the mean map's best cells. The
     /// mean maps of every query are kept (queries × target cells): an error, not an abort,
-    /// where they do not fit in memory.
-    fn run_averaged(&mut self, queries: &[[usize; 2]], reverse: bool, contexts: usize) -> Result<(usize, Vec<Candidate>), MatchError> {
+    /// where they do not fit in memory. With a `pool`, every batch is topped up to L with
+    /// random members of it (seeded by the shuffle), not by [`fill_batch`]'s rule.
+    fn run_averaged(&mut self, queries: &[[usize; 2]], reverse: bool, contexts: usize, pool: Option<&[[usize; 2]]>) -> Result<(usize, Vec<Candidate>), MatchError> {
         let l = self.engine.spec().latent.queries;
         // The target's slot: the source's with the roles swapped.
         let target = self.slots[usize::from(!reverse)];
@@ -433,11 +454,22 @@ impl<E: Elem> Matcher<E> {
         let (mean, batch_maps) = self.maps.split_at_mut(n * t);
         let mut batch = Vec::with_capacity(l);
         for k in 0..contexts {
-            let order = shuffled(n, self.opts.shuffle_seed.wrapping_add(0x9E37_79B9 * k as u64));
+            let seed = self.opts.shuffle_seed.wrapping_add(0x9E37_79B9 * k as u64);
+            let order = shuffled(n, seed);
+            let mut r = SplitMix::new(seed ^ 0x5EED);
             for chunk in order.chunks(l) {
                 let [a, b] = self.enc.get_disjoint_mut(self.slots).expect("two slots");
                 let (s, tg) = if reverse { (&*b, a) } else { (&*a, b) };
-                fill_batch(&mut batch, chunk, queries, &self.opts, l, s);
+                match pool {
+                    Some(pool) => {
+                        batch.clear();
+                        batch.extend(chunk.iter().map(|&i| queries[i]));
+                        while batch.len() < l && !pool.is_empty() {
+                            batch.push(pool[(r.next_u64() % pool.len() as u64) as usize]);
+                        }
+                    }
+                    None => fill_batch(&mut batch, chunk, queries, &self.opts, l, s),
+                }
                 let bm = &mut batch_maps[..batch.len() * t];
                 self.engine.match_batch_unrefined(&mut self.ws, s, tg, &batch, &mut self.out, Some(&mut *bm))?;
                 for (j, &i) in chunk.iter().enumerate() {
@@ -453,6 +485,50 @@ impl<E: Elem> Matcher<E> {
         let (s, tg) = if reverse { (b, a) } else { (a, b) };
         self.engine.refine_batch(&mut self.ws, s, tg, queries, &mut all)?;
         Ok((all.per_query, all.candidates))
+    }
+
+    /// [`MatchOptions::retry_contexts`]: the rejected queries (`pick` `(0, Some(false))`)
+    /// checked again under averaged maps. `net` and `back_q` are the pass's forward and back
+    /// queries (network pixels), the pools the retried batches are topped up from.
+    #[allow(clippy::too_many_arguments)]
+    fn retry_rejected(&mut self, queries: &[[f32; 2]], net: &[[usize; 2]], back_q: &[[usize; 2]], ps: &Prepared, pt: &Prepared, per: usize, fwd: &mut [Candidate], pick: &mut [(usize, Option<bool>)]) -> Result<(), MatchError> {
+        let k = self.opts.retry_contexts;
+        let tol = self.opts.mutual_px;
+        let lands = |b: [f32; 2], q: [f32; 2]| {
+            let b = to_original(b, ps);
+            ((b[0] - q[0]).powi(2) + (b[1] - q[1]).powi(2)).sqrt() <= tol
+        };
+        let fails: Vec<usize> = (0..queries.len()).filter(|&i| pick[i].1 == Some(false)).collect();
+        if fails.is_empty() {
+            return Ok(());
+        }
+        // The kept match's back-match alone: no forward match moves.
+        let bq: Vec<[usize; 2]> = fails.iter().map(|&i| back_q[i * per]).collect();
+        let (bper, back) = self.run_averaged(&bq, true, k, Some(back_q))?;
+        let mut still = Vec::new();
+        for (f, &i) in fails.iter().enumerate() {
+            if lands(back[f * bper].refined, queries[i]) {
+                pick[i] = (0, Some(true));
+            } else {
+                still.push(i);
+            }
+        }
+        if still.is_empty() {
+            return Ok(());
+        }
+        // The rest matched again, forward and back.
+        let sub: Vec<[usize; 2]> = still.iter().map(|&i| net[i]).collect();
+        let (_, fwd2) = self.run_averaged(&sub, false, k, Some(net))?;
+        let back2_q: Vec<[usize; 2]> =
+            fwd2.iter().map(|c| [(c.refined[0].round() as usize).min(pt.width - 1), (c.refined[1].round() as usize).min(pt.height - 1)]).collect();
+        let (bper2, back2) = self.run_averaged(&back2_q, true, k, Some(back_q))?;
+        for (f, &i) in still.iter().enumerate() {
+            if let Some(j) = (0..per).find(|&j| lands(back2[(f * per + j) * bper2].refined, queries[i])) {
+                fwd[i * per..(i + 1) * per].copy_from_slice(&fwd2[f * per..(f + 1) * per]);
+                pick[i] = (j, Some(true));
+            }
+        }
+        Ok(())
     }
 }
 
