@@ -366,15 +366,11 @@ impl<E: Elem> Matcher<E> {
         // the query unverified.
         let mut pick: Vec<(usize, Option<bool>)> = vec![(0, None); queries.len()];
         if self.opts.mutual {
-            let back_q: Vec<[usize; 2]> =
-                fwd.iter().map(|c| [(c.refined[0].round() as usize).min(pt.width - 1), (c.refined[1].round() as usize).min(pt.height - 1)]).collect();
+            let back_q = back_queries(&fwd, &pt);
             let (bper, back) = self.run(&back_q, true)?;
+            let tol = self.opts.mutual_px;
             for (i, (p, &q)) in pick.iter_mut().zip(queries).enumerate() {
-                let ok = |j: usize| {
-                    let b = to_original(back[(i * per + j) * bper].refined, &ps);
-                    ((b[0] - q[0]).powi(2) + (b[1] - q[1]).powi(2)).sqrt() <= self.opts.mutual_px
-                };
-                *p = match (0..per).find(|&j| ok(j)) {
+                *p = match (0..per).find(|&j| lands_within(back[(i * per + j) * bper].refined, q, &ps, tol)) {
                     Some(j) => (j, Some(true)),
                     None => (0, Some(false)),
                 };
@@ -494,10 +490,7 @@ impl<E: Elem> Matcher<E> {
     fn retry_rejected(&mut self, queries: &[[f32; 2]], net: &[[usize; 2]], back_q: &[[usize; 2]], ps: &Prepared, pt: &Prepared, per: usize, fwd: &mut [Candidate], pick: &mut [(usize, Option<bool>)]) -> Result<(), MatchError> {
         let k = self.opts.retry_contexts;
         let tol = self.opts.mutual_px;
-        let lands = |b: [f32; 2], q: [f32; 2]| {
-            let b = to_original(b, ps);
-            ((b[0] - q[0]).powi(2) + (b[1] - q[1]).powi(2)).sqrt() <= tol
-        };
+        let lands = |b: [f32; 2], q: [f32; 2]| lands_within(b, q, ps, tol);
         let fails: Vec<usize> = (0..queries.len()).filter(|&i| pick[i].1 == Some(false)).collect();
         if fails.is_empty() {
             return Ok(());
@@ -519,8 +512,7 @@ impl<E: Elem> Matcher<E> {
         // The rest matched again, forward and back.
         let sub: Vec<[usize; 2]> = still.iter().map(|&i| net[i]).collect();
         let (_, fwd2) = self.run_averaged(&sub, false, k, Some(net))?;
-        let back2_q: Vec<[usize; 2]> =
-            fwd2.iter().map(|c| [(c.refined[0].round() as usize).min(pt.width - 1), (c.refined[1].round() as usize).min(pt.height - 1)]).collect();
+        let back2_q = back_queries(&fwd2, pt);
         let (bper2, back2) = self.run_averaged(&back2_q, true, k, Some(back_q))?;
         for (f, &i) in still.iter().enumerate() {
             if let Some(j) = (0..per).find(|&j| lands(back2[(f * per + j) * bper2].refined, queries[i])) {
@@ -530,6 +522,19 @@ impl<E: Elem> Matcher<E> {
         }
         Ok(())
     }
+}
+
+/// The back pass's queries: each candidate's refined match (target network pixels),
+/// rounded to a pixel inside the target.
+fn back_queries(fwd: &[Candidate], pt: &Prepared) -> Vec<[usize; 2]> {
+    fwd.iter().map(|c| [(c.refined[0].round() as usize).min(pt.width - 1), (c.refined[1].round() as usize).min(pt.height - 1)]).collect()
+}
+
+/// The mutual test: whether back-match `b` (source network pixels) lands within `tol`
+/// original pixels of query `q`.
+fn lands_within(b: [f32; 2], q: [f32; 2], ps: &Prepared, tol: f32) -> bool {
+    let b = to_original(b, ps);
+    ((b[0] - q[0]).powi(2) + (b[1] - q[1]).powi(2)).sqrt() <= tol
 }
 
 /// `0..n` shuffled (Fisher-Yates) by `seed`: the order that batches the queries.
