@@ -12,7 +12,7 @@
 //! `sam eval`'s grid); `SYNTH_FILL_BELOW=N`: `MatchOptions::fill_below`; `SYNTH_MUTUAL=1`: with
 //! the mutual check, which chooses among the refinement candidates; `SYNTH_SUPPORT=0`:
 //! without `MatchOptions::neighbour_support`; `SYNTH_PREWARP=0`: without `MatchOptions::prewarp`;
-//! `SYNTH_SHUFFLE_SEED=N`: `MatchOptions::shuffle_seed`;
+//! `SYNTH_SHUFFLE_SEED=N`: `MatchOptions::shuffle_seed`; `SYNTH_RETRY=N`: `MatchOptions::retry_contexts`;
 //! `SYNTH_HOMOGRAPHY=R` with `SYNTH_MUTUAL=1`: each pair's homography from its mutual matches
 //! as `sam eval homography --ransac-runs R` fits it, its corner error against the pair's
 //! exact warp doubled to the evaluation's 640x480 frame, and the AUC@3/5/10 over the pairs:
@@ -40,6 +40,9 @@ fn main() {
     }
     if let Ok(v) = std::env::var("SYNTH_SHUFFLE_SEED") {
         opts.shuffle_seed = v.parse().expect("a seed");
+    }
+    if let Ok(v) = std::env::var("SYNTH_RETRY") {
+        opts.retry_contexts = v.parse().expect("a count");
     }
     let mut m = match args.get(6) {
         Some(w) => {

@@ -83,21 +83,20 @@ pub struct MatchOptions {
     /// themselves (`models/README.md`, session 34), but fits homographies worse (session
     /// 35's 12-pair AUC@10 0.275 against the default's 0.287).
     pub contexts: Option<usize>,
-    /// With the mutual check: the queries the first pass rejects are checked again with
-    /// each map the mean over this many batch contexts (0, the default: never). First a
-    /// rejected query's kept match is matched back alone: where that lands within
-    /// `mutual_px`, the match stays as it was, now mutual. Only a query that still fails is
-    /// matched again, forward and back, and takes its new candidates if that makes it
-    /// mutual. The retried queries fill whole batches, topped up to L with random queries
-    /// of the same pass as context; the prewarp's passes are not retried. On a pair matched
-    /// with itself a back-match is a coin flip that its batch decides for a query on a line
-    /// or at an edge, and the averaged check removes it: with 2 (and `refinement.rank_scale`
-    /// 1.5, `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched
-    /// with themselves, at a quarter more time on graf 1 -> 2 than one check, where
-    /// `contexts` 4 costs three to four times. Not the default: with those two spec lines
-    /// it fits homographies worse (12-pair AUC@10 0.276 against 0.287 over shuffle seeds
-    /// 0-2; MegaDepth MA@5 0.891 against 0.896 over seeds 0-11; `models/README.md`,
-    /// session 36).
+    /// With the mutual check: the final matches it rejected are checked again, with each
+    /// map the mean over this many batch contexts (0, the default: never), after the
+    /// prewarp has chosen its pass (the passes compete on their first checks alone), on the
+    /// pair as given. First a rejected query's match is matched back alone: where that
+    /// lands within `mutual_px`, the match stays as it was, now mutual. Only a query that
+    /// still fails is matched again, forward and back, and takes the first of its new
+    /// candidates that matches back. The retried queries fill whole batches, topped up to L
+    /// with random queries of the same direction as context. On a pair matched with itself
+    /// a back-match is a coin flip that its batch decides for a query on a line or at an
+    /// edge, and the averaged check removes it: with 2 (and `refinement.rank_scale` 1.5,
+    /// `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched with
+    /// themselves. Session 36 ran the check inside the first pass, where its extra mutual
+    /// matches won the prewarp's choice over better warped passes (stereo MA@5 fell;
+    /// `docs/measurements/amd-zen3-2026-12-24-s37-rules.md`).
     pub retry_contexts: usize,
     /// With several refinement candidates: a query takes the candidate most of its
     /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
@@ -223,12 +222,15 @@ impl<E: Elem> Matcher<E> {
 
     /// Each query's correspondent in the target.
     pub fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
-        let first = self.match_once(source, target, queries, Pass::First)?;
+        let mut m = self.match_once(source, target, queries, Pass::First)?;
         #[cfg(feature = "geometry")]
         if self.opts.prewarp && self.opts.mutual {
-            return self.prewarp_search(source, target, queries, first);
+            m = self.prewarp_search(source, target, queries, m)?;
         }
-        Ok(first)
+        if self.opts.mutual && self.opts.retry_contexts > 0 {
+            self.retry_rejected(source, target, queries, &mut m)?;
+        }
+        Ok(m)
     }
 
     /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography; where that
@@ -358,7 +360,7 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
-        let (per, mut fwd) = self.run(&net, false)?;
+        let (per, fwd) = self.run(&net, false)?;
         // Which candidate each query keeps: the best by logit, or with the mutual check the
         // best whose back-match lands within the tolerance (every candidate is matched
         // back, so `refinement.candidates = k` costs k times the back pass); then, with the
@@ -374,9 +376,6 @@ impl<E: Elem> Matcher<E> {
                     Some(j) => (j, Some(true)),
                     None => (0, Some(false)),
                 };
-            }
-            if self.opts.retry_contexts > 0 && pass == Pass::First {
-                self.retry_rejected(queries, &net, &back_q, &ps, &pt, per, &mut fwd, &mut pick)?;
             }
         }
         if self.opts.neighbour_support && per > 1 {
@@ -483,25 +482,29 @@ impl<E: Elem> Matcher<E> {
         Ok((all.per_query, all.candidates))
     }
 
-    /// [`MatchOptions::retry_contexts`]: the rejected queries (`pick` `(0, Some(false))`)
-    /// checked again under averaged maps. `net` and `back_q` are the pass's forward and back
-    /// queries (network pixels), the pools the retried batches are topped up from.
-    #[allow(clippy::too_many_arguments)]
-    fn retry_rejected(&mut self, queries: &[[f32; 2]], net: &[[usize; 2]], back_q: &[[usize; 2]], ps: &Prepared, pt: &Prepared, per: usize, fwd: &mut [Candidate], pick: &mut [(usize, Option<bool>)]) -> Result<(), MatchError> {
-        let k = self.opts.retry_contexts;
-        let tol = self.opts.mutual_px;
-        let lands = |b: [f32; 2], q: [f32; 2]| lands_within(b, q, ps, tol);
-        let fails: Vec<usize> = (0..queries.len()).filter(|&i| pick[i].1 == Some(false)).collect();
+    /// [`MatchOptions::retry_contexts`]: the final matches the mutual check rejected
+    /// (`mutual` `Some(false)`) checked again on the pair as given, under averaged maps,
+    /// after the prewarp has chosen its pass: the passes compete on their first checks
+    /// alone. Needs the pair's own encodings, which only the first pass writes.
+    fn retry_rejected(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], m: &mut Matches) -> Result<(), MatchError> {
+        let fails: Vec<usize> = (0..queries.len()).filter(|&i| m.matches[i].mutual == Some(false)).collect();
         if fails.is_empty() {
             return Ok(());
         }
-        // The kept match's back-match alone: no forward match moves.
-        let bq: Vec<[usize; 2]> = fails.iter().map(|&i| back_q[i * per]).collect();
-        let (bper, back) = self.run_averaged(&bq, true, k, Some(back_q))?;
+        let spec = self.engine.spec().clone();
+        let (ps, pt) = (prepare(&spec, source, "source")?, prepare(&spec, target, "target")?);
+        self.slots = [0, 1];
+        let (k, tol) = (self.opts.retry_contexts, self.opts.mutual_px);
+        let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
+        // Every final match's back query: the pool the retried back batches are topped up from.
+        let back_q: Vec<[usize; 2]> = m.matches.iter().map(|x| to_network(x.target, &pt)).collect();
+        // The final match's back-match alone: no forward match moves.
+        let bq: Vec<[usize; 2]> = fails.iter().map(|&i| back_q[i]).collect();
+        let (bper, back) = self.run_averaged(&bq, true, k, Some(&back_q))?;
         let mut still = Vec::new();
         for (f, &i) in fails.iter().enumerate() {
-            if lands(back[f * bper].refined, queries[i]) {
-                pick[i] = (0, Some(true));
+            if lands_within(back[f * bper].refined, queries[i], &ps, tol) {
+                m.matches[i].mutual = Some(true);
             } else {
                 still.push(i);
             }
@@ -509,15 +512,14 @@ impl<E: Elem> Matcher<E> {
         if still.is_empty() {
             return Ok(());
         }
-        // The rest matched again, forward and back.
+        // The rest matched again, forward and back; the first candidate that matches back wins.
         let sub: Vec<[usize; 2]> = still.iter().map(|&i| net[i]).collect();
-        let (_, fwd2) = self.run_averaged(&sub, false, k, Some(net))?;
-        let back2_q = back_queries(&fwd2, pt);
-        let (bper2, back2) = self.run_averaged(&back2_q, true, k, Some(back_q))?;
+        let (per, fwd) = self.run_averaged(&sub, false, k, Some(&net))?;
+        let (bper, back) = self.run_averaged(&back_queries(&fwd, &pt), true, k, Some(&back_q))?;
         for (f, &i) in still.iter().enumerate() {
-            if let Some(j) = (0..per).find(|&j| lands(back2[(f * per + j) * bper2].refined, queries[i])) {
-                fwd[i * per..(i + 1) * per].copy_from_slice(&fwd2[f * per..(f + 1) * per]);
-                pick[i] = (j, Some(true));
+            if let Some(j) = (0..per).find(|&j| lands_within(back[(f * per + j) * bper].refined, queries[i], &ps, tol)) {
+                let c = &fwd[f * per + j];
+                m.matches[i] = Match { source: queries[i], target: to_original(c.refined, &pt), coarse: to_original(c.coarse, &pt), score: c.score, mutual: Some(true) };
             }
         }
         Ok(())
