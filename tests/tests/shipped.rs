@@ -243,14 +243,15 @@ fn mutual_check_on_a_pair_matched_with_itself() {
 }
 
 /// The second check (`MatchOptions::retry_contexts`) only touches what the first check
-/// rejected: on a real pair, one pass (no prewarp), every match the first check keeps is
-/// the same with the second, and the second keeps more.
+/// rejected: on a real pair, with the prewarp (whose choice of pass the second check must
+/// not sway, session 37), every match the first check keeps is the same with the second,
+/// and the second keeps more.
 #[test]
 fn the_second_check_moves_only_rejected_matches() {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
     let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
-    let with = |retry_contexts| Matcher::<f32>::embedded(MatchOptions { mutual: true, prewarp: false, retry_contexts, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
+    let with = |retry_contexts| Matcher::<f32>::embedded(MatchOptions { mutual: true, retry_contexts, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
     let (one, two) = (with(0), with(2));
     let kept = |r: &sam_runtime::pipeline::Matches| r.matches.iter().filter(|m| m.mutual == Some(true)).count();
     for (a, b) in one.matches.iter().zip(&two.matches) {
