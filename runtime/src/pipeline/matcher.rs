@@ -83,20 +83,22 @@ pub struct MatchOptions {
     /// themselves (`models/README.md`, session 34), but fits homographies worse (session
     /// 35's 12-pair AUC@10 0.275 against the default's 0.287).
     pub contexts: Option<usize>,
-    /// With the mutual check: the final matches it rejected are checked again, with each
-    /// map the mean over this many batch contexts (0, the default: never), after the
-    /// prewarp has chosen its pass (the passes compete on their first checks alone), on the
-    /// pair as given. First a rejected query's match is matched back alone: where that
-    /// lands within `mutual_px`, the match stays as it was, now mutual. Only a query that
-    /// still fails is matched again, forward and back, and takes the first of its new
-    /// candidates that matches back. The retried queries fill whole batches, topped up to L
-    /// with random queries of the same direction as context. On a pair matched with itself
+    /// With the mutual check: in every pass, the queries it rejects are checked again with
+    /// each map the mean over this many batch contexts (0, the default: never). First a
+    /// rejected query's kept match is matched back alone: where that lands within
+    /// `mutual_px`, the match stays as it was, now mutual. Only a query that still fails is
+    /// matched again, forward and back, and takes its new candidates if that makes it
+    /// mutual. The retried queries fill whole batches, topped up to L with random queries
+    /// of the same pass as context. The prewarp's passes compete, and fit their
+    /// homographies, on their first checks alone: the second check's rescues must not
+    /// choose the pass (session 36 retried the first pass only, whose rescues then won over
+    /// better warped passes; session 37 retried after the choice, on the pair unwarped,
+    /// which re-matched MegaDepth's queries without the prewarp;
+    /// `docs/measurements/amd-zen3-2026-12-24-s37-rules.md`). On a pair matched with itself
     /// a back-match is a coin flip that its batch decides for a query on a line or at an
     /// edge, and the averaged check removes it: with 2 (and `refinement.rank_scale` 1.5,
     /// `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched with
-    /// themselves. Session 36 ran the check inside the first pass, where its extra mutual
-    /// matches won the prewarp's choice over better warped passes (stereo MA@5 fell;
-    /// `docs/measurements/amd-zen3-2026-12-24-s37-rules.md`).
+    /// themselves, at about twice the time of one check on graf 1 -> 2 with `--mnn`.
     pub retry_contexts: usize,
     /// With several refinement candidates: a query takes the candidate most of its
     /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
@@ -222,15 +224,12 @@ impl<E: Elem> Matcher<E> {
 
     /// Each query's correspondent in the target.
     pub fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
-        let mut m = self.match_once(source, target, queries, Pass::First)?;
+        let first = self.match_once(source, target, queries, Pass::First)?;
         #[cfg(feature = "geometry")]
         if self.opts.prewarp && self.opts.mutual {
-            m = self.prewarp_search(source, target, queries, m)?;
+            return self.prewarp_search(source, target, queries, first);
         }
-        if self.opts.mutual && self.opts.retry_contexts > 0 {
-            self.retry_rejected(source, target, queries, &mut m)?;
-        }
-        Ok(m)
+        Ok(first.0)
     }
 
     /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography; where that
@@ -246,7 +245,7 @@ impl<E: Elem> Matcher<E> {
     /// too, and the mutual count then picked it (the MegaDepth pair, MA@5 0.891 by inliers
     /// against 0.174 by the mutual count, `models/README.md`).
     #[cfg(feature = "geometry")]
-    fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Matches) -> Result<Matches, MatchError> {
+    fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Checked) -> Result<Matches, MatchError> {
         let first = Fitted::new(first);
         let mut best = self.prewarped(source, target, queries, first, false)?;
         if !best.weak(queries.len()) {
@@ -257,7 +256,7 @@ impl<E: Elem> Matcher<E> {
             // Source pixel p sees the target at ct + k (p - cs).
             let h = [k, 0.0, ct[0] - k * cs[0], 0.0, k, ct[1] - k * cs[1], 0.0, 0.0, 1.0];
             let Some(h_inv) = invert(&h) else { continue };
-            let zoomed = Fitted::new(self.warped_pass(source, target, queries, &best.m, &h, &h_inv, false)?);
+            let zoomed = Fitted::new(self.warped_pass(source, target, queries, &best, &h, &h_inv, false)?);
             let m = self.prewarped(source, target, queries, zoomed, true)?;
             if m.beats(&best, true) {
                 best = m;
@@ -275,8 +274,8 @@ impl<E: Elem> Matcher<E> {
     #[cfg(feature = "geometry")]
     fn prewarped(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Fitted, by_inliers: bool) -> Result<Fitted, MatchError> {
         let Some((h, h_inv)) = first.h else { return Ok(first) };
-        let a = Fitted::new(self.warped_pass(source, target, queries, &first.m, &h, &h_inv, false)?);
-        let b = Fitted::new(self.warped_pass(source, target, queries, &first.m, &h, &h_inv, true)?);
+        let a = Fitted::new(self.warped_pass(source, target, queries, &first, &h, &h_inv, false)?);
+        let b = Fitted::new(self.warped_pass(source, target, queries, &first, &h, &h_inv, true)?);
         Ok([a, b].into_iter().fold(first, |best, m| if m.beats(&best, by_inliers) { m } else { best }))
     }
 
@@ -291,23 +290,23 @@ impl<E: Elem> Matcher<E> {
         source: &DynamicImage,
         target: &DynamicImage,
         queries: &[[f32; 2]],
-        first: &Matches,
+        first: &Fitted,
         h: &[f64; 9],
         h_inv: &[f64; 9],
         in_target: bool,
-    ) -> Result<Matches, MatchError> {
+    ) -> Result<Checked, MatchError> {
         use crate::geometry::apply;
         let to_f32 = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
-        let mut out = first.clone();
+        let (mut out, mut kept) = (first.m.clone(), first.kept.clone());
         if !in_target {
             let warped = warp(target, h, source.width(), source.height());
-            let second = self.match_once(source, &warped, queries, Pass::WarpedTarget)?;
-            for (m, o) in second.matches.iter().zip(out.matches.iter_mut()) {
+            let (second, second_kept) = self.match_once(source, &warped, queries, Pass::WarpedTarget)?;
+            for (i, m) in second.matches.iter().enumerate() {
                 if let (Some(t), Some(c)) = (apply(h, f64x2(m.target)), apply(h, f64x2(m.coarse))) {
-                    *o = Match { target: to_f32(t), coarse: to_f32(c), ..*m };
+                    (out.matches[i], kept[i]) = (Match { target: to_f32(t), coarse: to_f32(c), ..*m }, second_kept[i]);
                 }
             }
-            return Ok(out);
+            return Ok((out, kept));
         }
         let (tw, th) = (target.width(), target.height());
         let (mut moved, mut which) = (Vec::new(), Vec::new());
@@ -320,22 +319,23 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let warped = warp(source, h_inv, tw, th);
-        let second = self.match_once(&warped, target, &moved, Pass::WarpedSource)?;
+        let (second, second_kept) = self.match_once(&warped, target, &moved, Pass::WarpedSource)?;
         // A moved query runs at its nearest network pixel: its match moves by the rest
         // (the warped source is in the target's frame, the local scale about one).
         let size = self.spec().input_size(tw as usize, th as usize).map_err(|e| ImageError::Size { path: "target".into(), source: e })?;
         let (sx, sy) = (tw as f32 / size.width as f32, th as f32 / size.height as f32);
         let snap = |v: f32, s: f32, n: usize| (v / s).round().min((n - 1) as f32) * s;
-        for (m, &i) in second.matches.iter().zip(&which) {
+        for ((m, &k), &i) in second.matches.iter().zip(&second_kept).zip(&which) {
             let [x, y] = m.source;
             let d = [x - snap(x, sx, size.width), y - snap(y, sy, size.height)];
-            out.matches[i] = Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m };
+            (out.matches[i], kept[i]) = (Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m }, k);
         }
-        Ok(out)
+        Ok((out, kept))
     }
 
-    /// One pass: each query's correspondent in the target.
-    fn match_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], pass: Pass) -> Result<Matches, MatchError> {
+    /// One pass: each query's correspondent in the target, and whether the first mutual
+    /// check kept it (what the prewarp's passes compete on).
+    fn match_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], pass: Pass) -> Result<Checked, MatchError> {
         let spec = self.engine.spec().clone();
         let ps = prepare(&spec, source, "source")?;
         let pt = prepare(&spec, target, "target")?;
@@ -360,13 +360,14 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
-        let (per, fwd) = self.run(&net, false)?;
+        let (per, mut fwd) = self.run(&net, false)?;
         // Which candidate each query keeps: the best by logit, or with the mutual check the
         // best whose back-match lands within the tolerance (every candidate is matched
         // back, so `refinement.candidates = k` costs k times the back pass); then, with the
         // neighbour support, the one its neighbours agree with where the first rule left
         // the query unverified.
         let mut pick: Vec<(usize, Option<bool>)> = vec![(0, None); queries.len()];
+        let mut kept = vec![false; queries.len()];
         if self.opts.mutual {
             let back_q = back_queries(&fwd, &pt);
             let (bper, back) = self.run(&back_q, true)?;
@@ -376,6 +377,10 @@ impl<E: Elem> Matcher<E> {
                     Some(j) => (j, Some(true)),
                     None => (0, Some(false)),
                 };
+            }
+            kept = pick.iter().map(|p| p.1 == Some(true)).collect();
+            if self.opts.retry_contexts > 0 {
+                self.retry_rejected(queries, &net, &back_q, &ps, &pt, per, &mut fwd, &mut pick)?;
             }
         }
         if self.opts.neighbour_support && per > 1 {
@@ -390,7 +395,7 @@ impl<E: Elem> Matcher<E> {
                 Match { source: q, target: to_original(c.refined, &pt), coarse: to_original(c.coarse, &pt), score: c.score, mutual }
             })
             .collect();
-        Ok(Matches { matches, source_size: [sw, sh], target_size: [target.width(), target.height()] })
+        Ok((Matches { matches, source_size: [sw, sh], target_size: [target.width(), target.height()] }, kept))
     }
 
     /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
@@ -482,29 +487,25 @@ impl<E: Elem> Matcher<E> {
         Ok((all.per_query, all.candidates))
     }
 
-    /// [`MatchOptions::retry_contexts`]: the final matches the mutual check rejected
-    /// (`mutual` `Some(false)`) checked again on the pair as given, under averaged maps,
-    /// after the prewarp has chosen its pass: the passes compete on their first checks
-    /// alone. Needs the pair's own encodings, which only the first pass writes.
-    fn retry_rejected(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], m: &mut Matches) -> Result<(), MatchError> {
-        let fails: Vec<usize> = (0..queries.len()).filter(|&i| m.matches[i].mutual == Some(false)).collect();
+    /// [`MatchOptions::retry_contexts`]: the rejected queries (`pick` `(0, Some(false))`)
+    /// checked again under averaged maps. `net` and `back_q` are the pass's forward and back
+    /// queries (network pixels), the pools the retried batches are topped up from.
+    #[allow(clippy::too_many_arguments)]
+    fn retry_rejected(&mut self, queries: &[[f32; 2]], net: &[[usize; 2]], back_q: &[[usize; 2]], ps: &Prepared, pt: &Prepared, per: usize, fwd: &mut [Candidate], pick: &mut [(usize, Option<bool>)]) -> Result<(), MatchError> {
+        let k = self.opts.retry_contexts;
+        let tol = self.opts.mutual_px;
+        let lands = |b: [f32; 2], q: [f32; 2]| lands_within(b, q, ps, tol);
+        let fails: Vec<usize> = (0..queries.len()).filter(|&i| pick[i].1 == Some(false)).collect();
         if fails.is_empty() {
             return Ok(());
         }
-        let spec = self.engine.spec().clone();
-        let (ps, pt) = (prepare(&spec, source, "source")?, prepare(&spec, target, "target")?);
-        self.slots = [0, 1];
-        let (k, tol) = (self.opts.retry_contexts, self.opts.mutual_px);
-        let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
-        // Every final match's back query: the pool the retried back batches are topped up from.
-        let back_q: Vec<[usize; 2]> = m.matches.iter().map(|x| to_network(x.target, &pt)).collect();
-        // The final match's back-match alone: no forward match moves.
-        let bq: Vec<[usize; 2]> = fails.iter().map(|&i| back_q[i]).collect();
-        let (bper, back) = self.run_averaged(&bq, true, k, Some(&back_q))?;
+        // The kept match's back-match alone: no forward match moves.
+        let bq: Vec<[usize; 2]> = fails.iter().map(|&i| back_q[i * per]).collect();
+        let (bper, back) = self.run_averaged(&bq, true, k, Some(back_q))?;
         let mut still = Vec::new();
         for (f, &i) in fails.iter().enumerate() {
-            if lands_within(back[f * bper].refined, queries[i], &ps, tol) {
-                m.matches[i].mutual = Some(true);
+            if lands(back[f * bper].refined, queries[i]) {
+                pick[i] = (0, Some(true));
             } else {
                 still.push(i);
             }
@@ -512,14 +513,15 @@ impl<E: Elem> Matcher<E> {
         if still.is_empty() {
             return Ok(());
         }
-        // The rest matched again, forward and back; the first candidate that matches back wins.
+        // The rest matched again, forward and back.
         let sub: Vec<[usize; 2]> = still.iter().map(|&i| net[i]).collect();
-        let (per, fwd) = self.run_averaged(&sub, false, k, Some(&net))?;
-        let (bper, back) = self.run_averaged(&back_queries(&fwd, &pt), true, k, Some(&back_q))?;
+        let (_, fwd2) = self.run_averaged(&sub, false, k, Some(net))?;
+        let back2_q = back_queries(&fwd2, pt);
+        let (bper2, back2) = self.run_averaged(&back2_q, true, k, Some(back_q))?;
         for (f, &i) in still.iter().enumerate() {
-            if let Some(j) = (0..per).find(|&j| lands_within(back[(f * per + j) * bper].refined, queries[i], &ps, tol)) {
-                let c = &fwd[f * per + j];
-                m.matches[i] = Match { source: queries[i], target: to_original(c.refined, &pt), coarse: to_original(c.coarse, &pt), score: c.score, mutual: Some(true) };
+            if let Some(j) = (0..per).find(|&j| lands(back2[(f * per + j) * bper2].refined, queries[i])) {
+                fwd[i * per..(i + 1) * per].copy_from_slice(&fwd2[f * per..(f + 1) * per]);
+                pick[i] = (j, Some(true));
             }
         }
         Ok(())
@@ -659,9 +661,14 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
 /// homography with its inverse where it has at least [`PREWARP_MIN_INLIERS`] inliers.
 /// The DLT's fit, without the evaluation's Levenberg–Marquardt steps: the gate's
 /// thresholds were chosen with it (session 26).
+/// A pass's matches and which of them its first mutual check kept.
+type Checked = (Matches, Vec<bool>);
+
 #[cfg(feature = "geometry")]
 struct Fitted {
     m: Matches,
+    /// Whether the first mutual check kept each match (the second check's rescues left out).
+    kept: Vec<bool>,
     mutual: usize,
     inliers: usize,
     h: Option<([f64; 9], [f64; 9])>,
@@ -669,15 +676,18 @@ struct Fitted {
 
 #[cfg(feature = "geometry")]
 impl Fitted {
-    fn new(m: Matches) -> Fitted {
+    /// The pass's homography and counts from the matches its first check kept: with
+    /// [`MatchOptions::retry_contexts`], the second check's rescues neither sway the
+    /// passes' competition nor the homography (session 37).
+    fn new((m, kept): Checked) -> Fitted {
         use crate::geometry::{find_homography, RansacOptions};
         let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
-            m.matches.iter().filter(|m| m.mutual == Some(true)).map(|m| (f64x2(m.source), f64x2(m.target))).unzip();
+            m.matches.iter().zip(&kept).filter(|(_, &k)| k).map(|(m, _)| (f64x2(m.source), f64x2(m.target))).unzip();
         let mutual = s.len();
-        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions { lm_iters: 0, ..Default::default() }) else { return Fitted { m, mutual, inliers: 0, h: None } };
+        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions { lm_iters: 0, ..Default::default() }) else { return Fitted { m, kept, mutual, inliers: 0, h: None } };
         let inliers = mask.iter().filter(|&&b| b).count();
         let h = if inliers >= PREWARP_MIN_INLIERS { invert(&h).map(|hi| (h, hi)) } else { None };
-        Fitted { m, mutual, inliers, h }
+        Fitted { m, kept, mutual, inliers, h }
     }
 
     /// Whether the prewarp tries [`PREWARP_ZOOMS`] after this pass: fewer inliers than
@@ -780,7 +790,8 @@ mod tests {
                 Match { source: q, target: t, coarse: t, score: 0.0, mutual: Some(mutual) }
             })
             .collect();
-        Fitted::new(Matches { matches, source_size: [640, 480], target_size: [640, 480] })
+        let kept = matches.iter().map(|m| m.mutual == Some(true)).collect();
+        Fitted::new((Matches { matches, source_size: [640, 480], target_size: [640, 480] }, kept))
     }
 
     /// The zoom hypotheses' trigger (session 26's G3): a pass with a homography of 40
