@@ -210,10 +210,10 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// (`refinement.rank_scale` 1.5) and windows 1 or 2 pixels short of an edge moved onto it
 /// (`refinement.edge_snap`, which the first column's queries need), either with each
 /// query's map the mean over four batch contexts (`head.contexts`, session 34's C4) or
-/// with the queries the first check rejects checked again over two
-/// (`MatchOptions::retry_contexts`, session 36's RT3); a back-match then replays its
+/// with the queries the first check rejects checked again over two, in each pass
+/// (`MatchOptions::retry_contexts`, session 37's RT5); a back-match then replays its
 /// forward match instead of a coin flip that its batch decides. Neither is the default:
-/// both fit homographies worse (sessions 35-36). The paper's dot argmax on the shipped
+/// C4 fits homographies worse (session 35), and RT5 is not yet judged in full (session 37). The paper's dot argmax on the shipped
 /// weights keeps 1166 (a neighbour whose feature is larger along the query's wins the
 /// window): nine in ten.
 #[test]

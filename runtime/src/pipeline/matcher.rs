@@ -776,7 +776,7 @@ mod tests {
     fn pass(n: usize, right: usize, scattered: usize) -> Fitted {
         let on = |i: usize| i % (n / right) == 0 && i / (n / right) < right;
         let mut others = 0;
-        let matches = (0..n)
+        let matches: Vec<Match> = (0..n)
             .map(|i| {
                 let q = [(i % 40) as f32 * 16.0, (i / 40) as f32 * 16.0];
                 let mutual = on(i) || {
