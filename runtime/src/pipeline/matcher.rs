@@ -656,14 +656,14 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
     Some(inv.map(|v| v / det))
 }
 
-/// A pass of [`MatchOptions::prewarp`]: its mutual count (what the first prewarp ranks by),
-/// and the homography (RANSAC, 3 px) of its mutual matches: the inlier count, and the
-/// homography with its inverse where it has at least [`PREWARP_MIN_INLIERS`] inliers.
-/// The DLT's fit, without the evaluation's Levenberg–Marquardt steps: the gate's
-/// thresholds were chosen with it (session 26).
 /// A pass's matches and which of them its first mutual check kept.
 type Checked = (Matches, Vec<bool>);
 
+/// A pass of [`MatchOptions::prewarp`]: its mutual count (what the first prewarp ranks by),
+/// and the homography (RANSAC, 3 px) of its mutual matches (those its first check kept):
+/// the inlier count, and the homography with its inverse where it has at least
+/// [`PREWARP_MIN_INLIERS`] inliers. The DLT's fit, without the evaluation's
+/// Levenberg–Marquardt steps: the gate's thresholds were chosen with it (session 26).
 #[cfg(feature = "geometry")]
 struct Fitted {
     m: Matches,
