@@ -13,6 +13,7 @@
 //! the mutual check, which chooses among the refinement candidates; `SYNTH_SUPPORT=0`:
 //! without `MatchOptions::neighbour_support`; `SYNTH_PREWARP=0`: without `MatchOptions::prewarp`;
 //! `SYNTH_SHUFFLE_SEED=N`: `MatchOptions::shuffle_seed`; `SYNTH_RETRY=N`: `MatchOptions::retry_contexts`;
+//! `SYNTH_RETRY_PX=P`: `MatchOptions::retry_px`;
 //! `SYNTH_HOMOGRAPHY=R` with `SYNTH_MUTUAL=1`: each pair's homography from its mutual matches
 //! as `sam eval homography --ransac-runs R` fits it, its corner error against the pair's
 //! exact warp doubled to the evaluation's 640x480 frame, and the AUC@3/5/10 over the pairs:
@@ -43,6 +44,9 @@ fn main() {
     }
     if let Ok(v) = std::env::var("SYNTH_RETRY") {
         opts.retry_contexts = v.parse().expect("a count");
+    }
+    if let Ok(v) = std::env::var("SYNTH_RETRY_PX") {
+        opts.retry_px = Some(v.parse().expect("pixels"));
     }
     let mut m = match args.get(6) {
         Some(w) => {

@@ -192,3 +192,13 @@ fn cli_checks_every_output_path_before_the_work() {
         assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains(want), "{args:?}: {stderr}");
     }
 }
+
+#[test]
+fn cli_rejects_a_tolerance_that_is_not_a_positive_number() {
+    let g = data_dir().join("homography/graf/1.png");
+    let g = g.to_str().unwrap();
+    for bad in ["--retry-px=0", "--retry-px=-1", "--retry-px=nan", "--retry-px=inf"] {
+        let (ok, _, stderr) = sam(&["match", g, g, "--mnn", "--retry", "2", bad]);
+        assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("--retry-px must be a positive number"), "{bad}: {stderr}");
+    }
+}

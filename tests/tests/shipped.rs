@@ -213,9 +213,9 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 /// with the queries the first check rejects checked again over two, in each pass
 /// (`MatchOptions::retry_contexts`, session 37's RT5); a back-match then replays its
 /// forward match instead of a coin flip that its batch decides. Neither is the default:
-/// C4 fits homographies worse (session 35), and RT5 is not yet judged in full (session 37). The paper's dot argmax on the shipped
-/// weights keeps 1166 (a neighbour whose feature is larger along the query's wins the
-/// window): nine in ten.
+/// both fit homographies worse (C4 in session 35, RT5 in session 38). The paper's dot
+/// argmax on the shipped weights keeps 1166 (a neighbour whose feature is larger along the
+/// query's wins the window): nine in ten.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
@@ -229,8 +229,8 @@ fn mutual_check_on_a_pair_matched_with_itself() {
     (c1.refinement.rank_scale, c1.refinement.edge_snap) = (Some(1.5), 2);
     let runs = [("graf", Matcher::<f32>::embedded(opts(None, 0)).unwrap(), 99), ("graf", Matcher::from_bytes(&dot, bytes, opts(None, 0)).unwrap(), 90)];
     let c4_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(Some(4), 0)).unwrap(), 100));
-    let rt3_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(None, 2)).unwrap(), 100));
-    for (pair, mut m, floor) in runs.into_iter().chain(c4_runs).chain(rt3_runs) {
+    let retry_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(None, 2)).unwrap(), 100));
+    for (pair, mut m, floor) in runs.into_iter().chain(c4_runs).chain(retry_runs) {
         let src = load_image(common::data_dir().join(format!("homography/{pair}/1.png"))).unwrap();
         let res = m.match_grid(&src, &src, 8).unwrap();
         let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();

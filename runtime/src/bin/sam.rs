@@ -178,6 +178,10 @@ struct EvalArgs {
     /// 0: no second check).
     #[arg(long)]
     retry: Option<usize>,
+    /// With --retry: the second check's tolerance in source pixels (default: the first
+    /// check's, 5).
+    #[arg(long)]
+    retry_px: Option<f32>,
 }
 
 #[derive(clap::Args)]
@@ -226,6 +230,10 @@ struct MatchArgs {
     /// 0: no second check).
     #[arg(long)]
     retry: Option<usize>,
+    /// With --retry: the second check's tolerance in source pixels (default: the first
+    /// check's, 5).
+    #[arg(long)]
+    retry_px: Option<f32>,
     /// Weights (safetensors); default: the model compiled into the binary.
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -511,7 +519,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 
 /// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
 fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
-    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry)?;
+    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
     let queries = a.queries.as_ref().map(read_queries).transpose()?;
     let start = std::time::Instant::now();
     let res = match &queries {
@@ -615,11 +623,14 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64, contexts: Option<usize>, retry: Option<usize>) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
+fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64, contexts: Option<usize>, retry: Option<usize>, retry_px: Option<f32>) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
+    if let Some(px) = retry_px.filter(|px| !(px.is_finite() && *px > 0.0)) {
+        return Err(format!("--retry-px must be a positive number of pixels, got {px}"));
+    }
     let d = MatchOptions::default();
     let retry_contexts = retry.unwrap_or(d.retry_contexts);
-    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, contexts, retry_contexts, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..d };
+    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, contexts, retry_contexts, retry_px, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..d };
     let (spec, w) = model(weights, spec)?;
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
 }
@@ -678,7 +689,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
-            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry)?;
+            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
             run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }

@@ -6,6 +6,8 @@
 //! come back in the caller's order.
 
 use image::DynamicImage;
+#[cfg(feature = "geometry")]
+use std::rc::Rc;
 use sam_spec::Spec;
 
 use super::preprocess::{prepare, prepare_refinement, ImageError, Prepared};
@@ -98,8 +100,21 @@ pub struct MatchOptions {
     /// a back-match is a coin flip that its batch decides for a query on a line or at an
     /// edge, and the averaged check removes it: with 2 (and `refinement.rank_scale` 1.5,
     /// `refinement.edge_snap` 2) sam-tiny keeps every match of graf and boat matched with
-    /// themselves, at about twice the time of one check on graf 1 -> 2 with `--mnn`.
+    /// themselves, but fits homographies worse (session 38: the set's 12-pair AUC@10 0.281
+    /// against 0.287 over three shuffle seeds, rule 2 of the rules file above). Under the
+    /// prewarp the second check runs once its passes are chosen, on the winner and the
+    /// passes it keeps matches of (session 38: the same matches as checking every pass
+    /// twice): `sam match --mnn` on graf 1 -> 2 in 13.15 and 13.63 s
+    /// against one check's 11.19 and 7.04 s, on the MegaDepth pair (the prewarp weak,
+    /// eleven passes) in 23.04 s against 20.06 s (53.24 s with every pass checked twice).
     pub retry_contexts: usize,
+    /// The second check's tolerance, source pixels (None: `mutual_px`). On a pair matched
+    /// with itself its rescues land on their queries; on real pairs most of those within
+    /// 5 px are wrong (session 38, `sam match --mnn --retry 2` with c1's spec lines:
+    /// homogr-adam rescues 27, 5 of them within 5 px of the truth, homogr-city 91 and 30),
+    /// and with 1 px few are left (1 and 0, 14 and 4), graf and boat with themselves still
+    /// keeping 1280 / 1280.
+    pub retry_px: Option<f32>,
     /// With several refinement candidates: a query takes the candidate most of its
     /// neighbours agree with (see [`neighbour_support`]). With the mutual check, only the
     /// queries none of whose candidates matches back, by their mutual neighbours' votes;
@@ -133,6 +148,7 @@ impl Default for MatchOptions {
             fill_below: 48,
             contexts: None,
             retry_contexts: 0,
+            retry_px: None,
             neighbour_support: true,
             #[cfg(feature = "geometry")]
             prewarp: true,
@@ -164,6 +180,7 @@ pub struct Matcher<E: Elem = f32> {
 /// Which images of a pass are the pair's own, already encoded by its first pass: the
 /// prewarp's passes warp one image and keep the other, which is then not encoded again.
 #[derive(Clone, Copy, PartialEq)]
+#[cfg_attr(not(feature = "geometry"), allow(dead_code))] // the warped passes: the prewarp's
 enum Pass {
     First,
     WarpedTarget,
@@ -224,12 +241,11 @@ impl<E: Elem> Matcher<E> {
 
     /// Each query's correspondent in the target.
     pub fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
-        let first = self.match_once(source, target, queries, Pass::First)?;
         #[cfg(feature = "geometry")]
         if self.opts.prewarp && self.opts.mutual {
-            return self.prewarp_search(source, target, queries, first);
+            return self.prewarp_search(source, target, queries);
         }
-        Ok(first.0)
+        Ok(self.match_once(source, target, queries, Pass::First)?.0)
     }
 
     /// [`MatchOptions::prewarp`]: the prewarp from the first pass's homography; where that
@@ -244,26 +260,74 @@ impl<E: Elem> Matcher<E> {
     /// whose matches are more consistent both ways makes a wrong zoom's matches mutual
     /// too, and the mutual count then picked it (the MegaDepth pair, MA@5 0.891 by inliers
     /// against 0.174 by the mutual count, `models/README.md`).
+    ///
+    /// With [`MatchOptions::retry_contexts`], every pass runs its first check only; the
+    /// second runs after the choice, on the winner and on the passes it keeps matches of
+    /// ([`second_check`](Self::second_check)): the same matches as checking every pass
+    /// twice, at the cost of one.
     #[cfg(feature = "geometry")]
-    fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Checked) -> Result<Matches, MatchError> {
-        let first = Fitted::new(first);
+    fn prewarp_search(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
+        let p = self.check_once(source, target, queries, Pass::First)?;
+        let first = Rc::new(self.fitted(queries, p, None)?);
         let mut best = self.prewarped(source, target, queries, first, false)?;
         if !best.weak(queries.len()) {
-            return Ok(best.m);
+            return Ok(self.second_check(queries, &best)?.0);
         }
         let (cs, ct) = ([source.width() as f64 / 2.0, source.height() as f64 / 2.0], [target.width() as f64 / 2.0, target.height() as f64 / 2.0]);
         for k in PREWARP_ZOOMS {
             // Source pixel p sees the target at ct + k (p - cs).
             let h = [k, 0.0, ct[0] - k * cs[0], 0.0, k, ct[1] - k * cs[1], 0.0, 0.0, 1.0];
             let Some(h_inv) = invert(&h) else { continue };
-            let zoomed = Fitted::new(self.warped_pass(source, target, queries, &best, &h, &h_inv, false)?);
+            let zoomed = Rc::new(self.warped_pass(source, target, queries, &best, &h, &h_inv, false)?);
             let m = self.prewarped(source, target, queries, zoomed, true)?;
             if m.beats(&best, true) {
                 best = m;
             }
         }
         // The winner's own homography, once more: a zoom's is rougher than a prewarp's.
-        Ok(self.prewarped(source, target, queries, best, true)?.m)
+        let best = self.prewarped(source, target, queries, best, true)?;
+        Ok(self.second_check(queries, &best)?.0)
+    }
+
+    /// A pass's matches under the first check; with [`MatchOptions::retry_contexts`], what
+    /// its second check needs, for [`second_check`](Self::second_check).
+    #[cfg(feature = "geometry")]
+    fn fitted(&mut self, queries: &[[f32; 2]], p: Pending, merge: Option<(Merge, Rc<Fitted>)>) -> Result<Fitted, MatchError> {
+        let own = self.finish(&p, false)?;
+        let checked = match &merge {
+            Some((mg, parent)) => mg.apply(queries, (parent.m.clone(), parent.kept.clone()), own),
+            None => own,
+        };
+        let mut f = Fitted::new(checked);
+        if self.opts.retry_contexts > 0 {
+            f.redo = Some(Box::new(Redo { pending: p, merge }));
+        }
+        Ok(f)
+    }
+
+    /// A prewarp pass's matches with the second check ([`MatchOptions::retry_contexts`]),
+    /// as [`match_once`](Self::match_once) gives them: its own pass checked again (the
+    /// warped image encoded again, later passes having taken its slot), merged with its
+    /// parent's where it has no match of its own. The parent's second check runs only where
+    /// one of those was rejected: a kept match is the same under both checks.
+    #[cfg(feature = "geometry")]
+    fn second_check(&mut self, queries: &[[f32; 2]], f: &Fitted) -> Result<Checked, MatchError> {
+        let Some(r) = &f.redo else { return Ok((f.m.clone(), f.kept.clone())) };
+        let p = &r.pending;
+        self.slots = p.slots;
+        if let Some((side, img)) = &p.warped {
+            let prep = if *side == 0 { &p.ps } else { &p.pt };
+            self.encode(*side, img, prep)?;
+        }
+        let own = self.finish(p, true)?;
+        let Some((mg, parent)) = &r.merge else { return Ok(own) };
+        let covered = mg.covered(queries.len(), &own.0);
+        let base = if (0..queries.len()).any(|i| !covered[i] && !parent.kept[i]) {
+            self.second_check(queries, parent)?
+        } else {
+            (parent.m.clone(), parent.kept.clone())
+        };
+        Ok(mg.apply(queries, base, own))
     }
 
     /// The second pass of [`MatchOptions::prewarp`]: from the homography of a pass's
@@ -272,10 +336,10 @@ impl<E: Elem> Matcher<E> {
     /// the one with the most mutual matches, or `by_inliers` homography inliers (the given
     /// pass where none has more).
     #[cfg(feature = "geometry")]
-    fn prewarped(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Fitted, by_inliers: bool) -> Result<Fitted, MatchError> {
+    fn prewarped(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], first: Rc<Fitted>, by_inliers: bool) -> Result<Rc<Fitted>, MatchError> {
         let Some((h, h_inv)) = first.h else { return Ok(first) };
-        let a = Fitted::new(self.warped_pass(source, target, queries, &first, &h, &h_inv, false)?);
-        let b = Fitted::new(self.warped_pass(source, target, queries, &first, &h, &h_inv, true)?);
+        let a = Rc::new(self.warped_pass(source, target, queries, &first, &h, &h_inv, false)?);
+        let b = Rc::new(self.warped_pass(source, target, queries, &first, &h, &h_inv, true)?);
         Ok([a, b].into_iter().fold(first, |best, m| if m.beats(&best, by_inliers) { m } else { best }))
     }
 
@@ -285,28 +349,22 @@ impl<E: Elem> Matcher<E> {
     /// it moves outside the target keep `first`'s match), the matches as they are, at the
     /// target's own resolution.
     #[cfg(feature = "geometry")]
+    #[allow(clippy::too_many_arguments)]
     fn warped_pass(
         &mut self,
         source: &DynamicImage,
         target: &DynamicImage,
         queries: &[[f32; 2]],
-        first: &Fitted,
+        first: &Rc<Fitted>,
         h: &[f64; 9],
         h_inv: &[f64; 9],
         in_target: bool,
-    ) -> Result<Checked, MatchError> {
+    ) -> Result<Fitted, MatchError> {
         use crate::geometry::apply;
-        let to_f32 = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
-        let (mut out, mut kept) = (first.m.clone(), first.kept.clone());
         if !in_target {
             let warped = warp(target, h, source.width(), source.height());
-            let (second, second_kept) = self.match_once(source, &warped, queries, Pass::WarpedTarget)?;
-            for (i, m) in second.matches.iter().enumerate() {
-                if let (Some(t), Some(c)) = (apply(h, f64x2(m.target)), apply(h, f64x2(m.coarse))) {
-                    (out.matches[i], kept[i]) = (Match { target: to_f32(t), coarse: to_f32(c), ..*m }, second_kept[i]);
-                }
-            }
-            return Ok((out, kept));
+            let p = self.check_once(source, &warped, queries, Pass::WarpedTarget)?;
+            return self.fitted(queries, p, Some((Merge::Target(*h), first.clone())));
         }
         let (tw, th) = (target.width(), target.height());
         let (mut moved, mut which) = (Vec::new(), Vec::new());
@@ -319,23 +377,34 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let warped = warp(source, h_inv, tw, th);
-        let (second, second_kept) = self.match_once(&warped, target, &moved, Pass::WarpedSource)?;
-        // A moved query runs at its nearest network pixel: its match moves by the rest
-        // (the warped source is in the target's frame, the local scale about one).
+        let p = self.check_once(&warped, target, &moved, Pass::WarpedSource)?;
         let size = self.spec().input_size(tw as usize, th as usize).map_err(|e| ImageError::Size { path: "target".into(), source: e })?;
-        let (sx, sy) = (tw as f32 / size.width as f32, th as f32 / size.height as f32);
-        let snap = |v: f32, s: f32, n: usize| (v / s).round().min((n - 1) as f32) * s;
-        for ((m, &k), &i) in second.matches.iter().zip(&second_kept).zip(&which) {
-            let [x, y] = m.source;
-            let d = [x - snap(x, sx, size.width), y - snap(y, sy, size.height)];
-            (out.matches[i], kept[i]) = (Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m }, k);
-        }
-        Ok((out, kept))
+        let step = [tw as f32 / size.width as f32, th as f32 / size.height as f32];
+        self.fitted(queries, p, Some((Merge::Source { which, step, size: [size.width, size.height] }, first.clone())))
     }
 
     /// One pass: each query's correspondent in the target, and whether the first mutual
     /// check kept it (what the prewarp's passes compete on).
     fn match_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], pass: Pass) -> Result<Checked, MatchError> {
+        let p = self.check_once(source, target, queries, pass)?;
+        self.finish(&p, true)
+    }
+
+    /// Encodes `img` (prepared as `p`) into the slot of this pass's side (0 source, 1 target).
+    fn encode(&mut self, side: usize, img: &DynamicImage, p: &Prepared) -> Result<(), MatchError> {
+        let name = ["source", "target"][side];
+        let r = prepare_refinement(self.engine.spec(), img, name)?;
+        let enc = &mut self.enc[self.slots[side]];
+        self.engine.encode_backbone(p, &mut self.ws, enc)?;
+        self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
+        Ok(())
+    }
+
+    /// A pass up to its first mutual check: each query's candidates, and which one each
+    /// keeps, the best by logit, or with the mutual check the best whose back-match lands
+    /// within the tolerance (every candidate is matched back, so `refinement.candidates =
+    /// k` costs k times the back pass).
+    fn check_once(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]], pass: Pass) -> Result<Pending, MatchError> {
         let spec = self.engine.spec().clone();
         let ps = prepare(&spec, source, "source")?;
         let pt = prepare(&spec, target, "target")?;
@@ -351,25 +420,24 @@ impl<E: Elem> Matcher<E> {
             Pass::WarpedTarget => [0, 2],
             Pass::WarpedSource => [2, 1],
         };
-        for (i, (img, p, name)) in [(source, &ps, "source"), (target, &pt, "target")].into_iter().enumerate() {
-            if pass == Pass::First || self.slots[i] == 2 {
-                let r = prepare_refinement(&spec, img, name)?;
-                let enc = &mut self.enc[self.slots[i]];
-                self.engine.encode_backbone(p, &mut self.ws, enc)?;
-                self.engine.encode_refinement_from(r.as_ref(), &mut self.ws, enc)?;
+        for (side, (img, p)) in [(source, &ps), (target, &pt)].into_iter().enumerate() {
+            if pass == Pass::First || self.slots[side] == 2 {
+                self.encode(side, img, p)?;
             }
         }
+        // Kept for a second check after the prewarp's choice, when later passes will have
+        // taken the third slot.
+        let warped = match pass {
+            Pass::WarpedTarget if self.opts.retry_contexts > 0 => Some((1, target.clone())),
+            Pass::WarpedSource if self.opts.retry_contexts > 0 => Some((0, source.clone())),
+            _ => None,
+        };
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
-        let (per, mut fwd) = self.run(&net, false)?;
-        // Which candidate each query keeps: the best by logit, or with the mutual check the
-        // best whose back-match lands within the tolerance (every candidate is matched
-        // back, so `refinement.candidates = k` costs k times the back pass); then, with the
-        // neighbour support, the one its neighbours agree with where the first rule left
-        // the query unverified.
+        let (per, fwd) = self.run(&net, false)?;
         let mut pick: Vec<(usize, Option<bool>)> = vec![(0, None); queries.len()];
-        let mut kept = vec![false; queries.len()];
+        let mut back_q = Vec::new();
         if self.opts.mutual {
-            let back_q = back_queries(&fwd, &pt);
+            back_q = back_queries(&fwd, &pt);
             let (bper, back) = self.run(&back_q, true)?;
             let tol = self.opts.mutual_px;
             for (i, (p, &q)) in pick.iter_mut().zip(queries).enumerate() {
@@ -378,24 +446,34 @@ impl<E: Elem> Matcher<E> {
                     None => (0, Some(false)),
                 };
             }
-            kept = pick.iter().map(|p| p.1 == Some(true)).collect();
-            if self.opts.retry_contexts > 0 {
-                self.retry_rejected(queries, &net, &back_q, &ps, &pt, per, &mut fwd, &mut pick)?;
-            }
         }
-        if self.opts.neighbour_support && per > 1 {
-            neighbour_support(&net, &fwd, per, &mut pick);
+        let sizes = [[sw, sh], [target.width(), target.height()]];
+        Ok(Pending { queries: queries.to_vec(), net, back_q, ps, pt, per, fwd, pick, sizes, slots: self.slots, warped })
+    }
+
+    /// The rest of a pass from its first check: with `retry` (and
+    /// [`MatchOptions::retry_contexts`]) the second check, then with the neighbour support
+    /// the candidate its neighbours agree with where the checks left a query unverified.
+    fn finish(&mut self, p: &Pending, retry: bool) -> Result<Checked, MatchError> {
+        let kept = p.pick.iter().map(|k| k.1 == Some(true)).collect();
+        let (mut fwd, mut pick) = (p.fwd.clone(), p.pick.clone());
+        if retry && self.opts.mutual && self.opts.retry_contexts > 0 {
+            self.retry_rejected(&p.queries, &p.net, &p.back_q, &p.ps, &p.pt, p.per, &mut fwd, &mut pick)?;
         }
-        let matches = queries
+        if self.opts.neighbour_support && p.per > 1 {
+            neighbour_support(&p.net, &fwd, p.per, &mut pick);
+        }
+        let matches = p
+            .queries
             .iter()
             .zip(&pick)
             .enumerate()
             .map(|(i, (&q, &(j, mutual)))| {
-                let c = &fwd[i * per + j];
-                Match { source: q, target: to_original(c.refined, &pt), coarse: to_original(c.coarse, &pt), score: c.score, mutual }
+                let c = &fwd[i * p.per + j];
+                Match { source: q, target: to_original(c.refined, &p.pt), coarse: to_original(c.coarse, &p.pt), score: c.score, mutual }
             })
             .collect();
-        Ok((Matches { matches, source_size: [sw, sh], target_size: [target.width(), target.height()] }, kept))
+        Ok((Matches { matches, source_size: p.sizes[0], target_size: p.sizes[1] }, kept))
     }
 
     /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
@@ -493,7 +571,7 @@ impl<E: Elem> Matcher<E> {
     #[allow(clippy::too_many_arguments)]
     fn retry_rejected(&mut self, queries: &[[f32; 2]], net: &[[usize; 2]], back_q: &[[usize; 2]], ps: &Prepared, pt: &Prepared, per: usize, fwd: &mut [Candidate], pick: &mut [(usize, Option<bool>)]) -> Result<(), MatchError> {
         let k = self.opts.retry_contexts;
-        let tol = self.opts.mutual_px;
+        let tol = self.opts.retry_px.unwrap_or(self.opts.mutual_px);
         let lands = |b: [f32; 2], q: [f32; 2]| lands_within(b, q, ps, tol);
         let fails: Vec<usize> = (0..queries.len()).filter(|&i| pick[i].1 == Some(false)).collect();
         if fails.is_empty() {
@@ -659,6 +737,88 @@ pub fn invert(h: &[f64; 9]) -> Option<[f64; 9]> {
 /// A pass's matches and which of them its first mutual check kept.
 type Checked = (Matches, Vec<bool>);
 
+/// A pass after its first mutual check ([`Matcher::check_once`]): what the rest of it
+/// ([`Matcher::finish`]) needs, the second check included.
+#[cfg_attr(not(feature = "geometry"), allow(dead_code))] // `slots`, `warped`: the prewarp's
+struct Pending {
+    queries: Vec<[f32; 2]>,
+    /// The queries in network pixels.
+    net: Vec<[usize; 2]>,
+    /// The back pass's queries (empty without the mutual check).
+    back_q: Vec<[usize; 2]>,
+    ps: Prepared,
+    pt: Prepared,
+    per: usize,
+    fwd: Vec<Candidate>,
+    pick: Vec<(usize, Option<bool>)>,
+    sizes: [[u32; 2]; 2],
+    slots: [usize; 2],
+    /// With [`MatchOptions::retry_contexts`], a warped pass's warped image and its side.
+    warped: Option<(usize, DynamicImage)>,
+}
+
+/// How a warped pass's own matches replace its parent's ([`Matcher::warped_pass`]).
+#[cfg(feature = "geometry")]
+enum Merge {
+    /// The target warped by `h`: every match mapped by `h`, where `h` maps it.
+    Target([f64; 9]),
+    /// The source warped into the target's frame: the queries `which` moved there (the
+    /// rest keep the parent's), at the target's network `size` of pixel `step`.
+    Source { which: Vec<usize>, step: [f32; 2], size: [usize; 2] },
+}
+
+#[cfg(feature = "geometry")]
+impl Merge {
+    /// Which of the pair's queries take a match from `own`.
+    fn covered(&self, n: usize, own: &Matches) -> Vec<bool> {
+        use crate::geometry::apply;
+        let mut c = vec![false; n];
+        match self {
+            Merge::Target(h) => {
+                for (c, m) in c.iter_mut().zip(&own.matches) {
+                    *c = apply(h, f64x2(m.target)).is_some() && apply(h, f64x2(m.coarse)).is_some();
+                }
+            }
+            Merge::Source { which, .. } => which.iter().for_each(|&i| c[i] = true),
+        }
+        c
+    }
+
+    /// `parent`'s matches, each replaced by `own`'s where it has one.
+    fn apply(&self, queries: &[[f32; 2]], (mut out, mut kept): Checked, (own, own_kept): Checked) -> Checked {
+        use crate::geometry::apply;
+        let to_f32 = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
+        match self {
+            Merge::Target(h) => {
+                for (i, m) in own.matches.iter().enumerate() {
+                    if let (Some(t), Some(c)) = (apply(h, f64x2(m.target)), apply(h, f64x2(m.coarse))) {
+                        (out.matches[i], kept[i]) = (Match { target: to_f32(t), coarse: to_f32(c), ..*m }, own_kept[i]);
+                    }
+                }
+            }
+            Merge::Source { which, step, size } => {
+                // A moved query runs at its nearest network pixel: its match moves by the
+                // rest (the warped source is in the target's frame, the local scale about one).
+                let snap = |v: f32, s: f32, n: usize| (v / s).round().min((n - 1) as f32) * s;
+                for ((m, &k), &i) in own.matches.iter().zip(&own_kept).zip(which) {
+                    let [x, y] = m.source;
+                    let d = [x - snap(x, step[0], size[0]), y - snap(y, step[1], size[1])];
+                    (out.matches[i], kept[i]) = (Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m }, k);
+                }
+            }
+        }
+        (out, kept)
+    }
+}
+
+/// A pass's second check, deferred until the prewarp has chosen ([`Matcher::second_check`]).
+#[cfg(feature = "geometry")]
+struct Redo {
+    pending: Pending,
+    /// A warped pass's merge and the pass it came from.
+    merge: Option<(Merge, Rc<Fitted>)>,
+}
+
 /// A pass of [`MatchOptions::prewarp`]: its mutual count (what the first prewarp ranks by),
 /// and the homography (RANSAC, 3 px) of its mutual matches (those its first check kept):
 /// the inlier count, and the homography with its inverse where it has at least
@@ -672,6 +832,8 @@ struct Fitted {
     mutual: usize,
     inliers: usize,
     h: Option<([f64; 9], [f64; 9])>,
+    /// With [`MatchOptions::retry_contexts`]: the pass as it was before its second check.
+    redo: Option<Box<Redo>>,
 }
 
 #[cfg(feature = "geometry")]
@@ -684,10 +846,10 @@ impl Fitted {
         let (s, t): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
             m.matches.iter().zip(&kept).filter(|(_, &k)| k).map(|(m, _)| (f64x2(m.source), f64x2(m.target))).unzip();
         let mutual = s.len();
-        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions { lm_iters: 0, ..Default::default() }) else { return Fitted { m, kept, mutual, inliers: 0, h: None } };
+        let Some((h, mask)) = find_homography(&s, &t, &RansacOptions { lm_iters: 0, ..Default::default() }) else { return Fitted { m, kept, mutual, inliers: 0, h: None, redo: None } };
         let inliers = mask.iter().filter(|&&b| b).count();
         let h = if inliers >= PREWARP_MIN_INLIERS { invert(&h).map(|hi| (h, hi)) } else { None };
-        Fitted { m, kept, mutual, inliers, h }
+        Fitted { m, kept, mutual, inliers, h, redo: None }
     }
 
     /// Whether the prewarp tries [`PREWARP_ZOOMS`] after this pass: fewer inliers than
