@@ -321,7 +321,7 @@ impl<E: Elem> Matcher<E> {
         }
         let own = self.finish(p, true)?;
         let Some((mg, parent)) = &r.merge else { return Ok(own) };
-        let covered = mg.covered(queries.len(), &own.0);
+        let covered = mg.covered(queries, &own.0);
         let base = if (0..queries.len()).any(|i| !covered[i] && !parent.kept[i]) {
             self.second_check(queries, parent)?
         } else {
@@ -456,9 +456,10 @@ impl<E: Elem> Matcher<E> {
     /// the candidate its neighbours agree with where the checks left a query unverified.
     fn finish(&mut self, p: &Pending, retry: bool) -> Result<Checked, MatchError> {
         let kept = p.pick.iter().map(|k| k.1 == Some(true)).collect();
-        let (mut fwd, mut pick) = (p.fwd.clone(), p.pick.clone());
+        // The candidates are copied only where the second check changes them.
+        let (mut fwd, mut pick) = (std::borrow::Cow::Borrowed(&p.fwd[..]), p.pick.clone());
         if retry && self.opts.mutual && self.opts.retry_contexts > 0 {
-            self.retry_rejected(&p.queries, &p.net, &p.back_q, &p.ps, &p.pt, p.per, &mut fwd, &mut pick)?;
+            self.retry_rejected(&p.queries, &p.net, &p.back_q, &p.ps, &p.pt, p.per, fwd.to_mut(), &mut pick)?;
         }
         if self.opts.neighbour_support && p.per > 1 {
             neighbour_support(&p.net, &fwd, p.per, &mut pick);
@@ -769,43 +770,44 @@ enum Merge {
 
 #[cfg(feature = "geometry")]
 impl Merge {
-    /// Which of the pair's queries take a match from `own`.
-    fn covered(&self, n: usize, own: &Matches) -> Vec<bool> {
+    /// `own`'s matches in the pair's frame, each with the pair's query it replaces and its
+    /// index in `own`: the one test of which queries a warped pass covers.
+    fn mapped(&self, queries: &[[f32; 2]], own: &Matches) -> Vec<(usize, usize, Match)> {
         use crate::geometry::apply;
-        let mut c = vec![false; n];
+        let to_f32 = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
         match self {
-            Merge::Target(h) => {
-                for (c, m) in c.iter_mut().zip(&own.matches) {
-                    *c = apply(h, f64x2(m.target)).is_some() && apply(h, f64x2(m.coarse)).is_some();
-                }
+            Merge::Target(h) => (own.matches.iter().enumerate())
+                .filter_map(|(k, m)| {
+                    let (t, c) = (apply(h, f64x2(m.target))?, apply(h, f64x2(m.coarse))?);
+                    Some((k, k, Match { target: to_f32(t), coarse: to_f32(c), ..*m }))
+                })
+                .collect(),
+            Merge::Source { which, step, size } => {
+                // A moved query runs at its nearest network pixel: its match moves by the
+                // rest (the warped source is in the target's frame, the local scale about one).
+                let snap = |v: f32, s: f32, n: usize| (v / s).round().min((n - 1) as f32) * s;
+                (own.matches.iter().zip(which).enumerate())
+                    .map(|(k, (m, &i))| {
+                        let [x, y] = m.source;
+                        let d = [x - snap(x, step[0], size[0]), y - snap(y, step[1], size[1])];
+                        (i, k, Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m })
+                    })
+                    .collect()
             }
-            Merge::Source { which, .. } => which.iter().for_each(|&i| c[i] = true),
         }
+    }
+
+    /// Which of the pair's queries take a match from `own`.
+    fn covered(&self, queries: &[[f32; 2]], own: &Matches) -> Vec<bool> {
+        let mut c = vec![false; queries.len()];
+        self.mapped(queries, own).into_iter().for_each(|(i, _, _)| c[i] = true);
         c
     }
 
     /// `parent`'s matches, each replaced by `own`'s where it has one.
     fn apply(&self, queries: &[[f32; 2]], (mut out, mut kept): Checked, (own, own_kept): Checked) -> Checked {
-        use crate::geometry::apply;
-        let to_f32 = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
-        match self {
-            Merge::Target(h) => {
-                for (i, m) in own.matches.iter().enumerate() {
-                    if let (Some(t), Some(c)) = (apply(h, f64x2(m.target)), apply(h, f64x2(m.coarse))) {
-                        (out.matches[i], kept[i]) = (Match { target: to_f32(t), coarse: to_f32(c), ..*m }, own_kept[i]);
-                    }
-                }
-            }
-            Merge::Source { which, step, size } => {
-                // A moved query runs at its nearest network pixel: its match moves by the
-                // rest (the warped source is in the target's frame, the local scale about one).
-                let snap = |v: f32, s: f32, n: usize| (v / s).round().min((n - 1) as f32) * s;
-                for ((m, &k), &i) in own.matches.iter().zip(&own_kept).zip(which) {
-                    let [x, y] = m.source;
-                    let d = [x - snap(x, step[0], size[0]), y - snap(y, step[1], size[1])];
-                    (out.matches[i], kept[i]) = (Match { source: queries[i], target: [m.target[0] + d[0], m.target[1] + d[1]], ..*m }, k);
-                }
-            }
+        for (i, k, m) in self.mapped(queries, &own) {
+            (out.matches[i], kept[i]) = (m, own_kept[k]);
         }
         (out, kept)
     }
