@@ -1,7 +1,10 @@
-"""The summary of scripts/judge.sh's measurements: what session 30's rule 4 compares."""
-import glob, json, math, os, re, sys
+"""The summary of scripts/judge.sh's measurements: each measure per shuffle seed, its mean
+and sd over the seeds, and with a second directory (the default's) the rules' test:
+mean_C >= mean_R - 2 sqrt(s_R^2/n_R + s_C^2/n_C) (docs/measurements/amd-zen3-2026-12-25-s39-rules.md).
 
-out = sys.argv[1]
+    python3 scripts/judge_summary.py OUT [BASE]
+"""
+import glob, json, math, os, re, statistics, sys
 
 
 def auc(errors, th):
@@ -21,27 +24,52 @@ def ma5(path):
     raise ValueError(f"{path}: no MA row")
 
 
-def mean(v):
-    return sum(v) / len(v)
+def seeds(out, pattern):
+    """The shuffle seeds measured in out, by their files' names, in order."""
+    found = (re.search(r"-s(\d+)\.", os.path.basename(f)) for f in glob.glob(f"{out}/{pattern}"))
+    return sorted(int(m.group(1)) for m in found if m)
 
 
+def measures(out):
+    """Each measure's value per seed: {name: {seed: value}}."""
+    m = {}
+    for what in ["pose", "stereo"]:
+        m[f"{what} MA@5"] = {s: ma5(f"{out}/{what}-s{s}.txt") for s in seeds(out, f"{what}-s*.txt")}
+    for s in seeds(out, "hom-s*.json"):
+        j = json.load(open(f"{out}/hom-s{s}.json"))
+        pp = j["per_pair"]
+        runs = range(len(pp[0]["errors"]))
+        # evd-adam left out: its rescue by the prewarp succeeds or fails with the seed.
+        a12 = statistics.mean(auc([p["errors"][r] for p in pp if p["name"] != "evd-adam"], 10.0) for r in runs)
+        for k, v in [("MA@5", j["ma"]["5"]), ("MA_text@5", j["ma_text"]["5"]), ("AUC@10 12 pairs", a12), ("AUC@10 13 pairs", j["auc"]["10"])]:
+            m.setdefault(f"homography {k}", {})[s] = v
+    return m
+
+
+def line(name, v):
+    vals = list(v.values())
+    sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
+    return f"{name}: " + " ".join(f"{x:.4f}" for x in vals) + f"  (seeds {min(v)}-{max(v)}) mean {statistics.mean(vals):.4f} sd {sd:.4f}"
+
+
+out = sys.argv[1]
+base = measures(sys.argv[2]) if len(sys.argv) > 2 else {}
 for x in ["graf", "boat"]:
-    m = json.load(open(f"{out}/self-{x}.json"))
-    kept = [p for p in m if p["mutual"]]
-    near = [p for p in kept if math.dist(p["source"], p["target"]) <= 5]
-    print(f"self {x}: {len(kept)} of {len(m)} kept, {len(near)} within 5 px")
-for what in ["pose", "stereo"]:
-    v = [ma5(f"{out}/{what}-s{s}.txt") for s in range(5)]
-    print(f"{what} MA@5 by shuffle seed: " + " ".join(f"{a:.3f}" for a in v) + f"  mean {mean(v):.4f}")
-rows = []
-for s in range(3):
-    j = json.load(open(f"{out}/hom-s{s}.json"))
-    pp = j["per_pair"]
-    runs = range(len(pp[0]["errors"]))
-    a12 = mean([auc([p["errors"][r] for p in pp if p["name"] != "evd-adam"], 10.0) for r in runs])
-    rows.append((j["ma"]["5"], j["ma_text"]["5"], a12, j["auc"]["10"]))
-    print(f"homography seed {s}: MA@5 %.4f MA_text@5 %.4f AUC@10 12 pairs %.4f (13: %.4f)" % rows[-1])
-print("homography mean: MA@5 %.4f MA_text@5 %.4f AUC@10 12 pairs %.4f (13: %.4f)" % tuple(mean([r[k] for r in rows]) for k in range(4)))
+    f = f"{out}/self-{x}.json"
+    if os.path.exists(f):
+        m = json.load(open(f))
+        kept = [p for p in m if p["mutual"]]
+        near = [p for p in kept if math.dist(p["source"], p["target"]) <= 5]
+        print(f"self {x}: {len(kept)} of {len(m)} kept, {len(near)} within 5 px")
+for name, v in measures(out).items():
+    if not v:
+        continue
+    print(line(name, v))
+    r = base.get(name)
+    if r and len(r) > 1 and len(v) > 1:
+        (mr, sr), (mc, sc) = [(statistics.mean(x.values()), statistics.stdev(x.values())) for x in (r, v)]
+        th = mr - 2 * math.sqrt(sr**2 / len(r) + sc**2 / len(v))
+        print(f"  base: {line(name, r).split(': ', 1)[1]}; threshold {th:.4f}: " + ("passes" if mc >= th else "FAILS"))
 for f in sorted(glob.glob(f"{out}/synth-*.txt")):
     text = open(f).read()
     hom = re.search(r"homography AUC @3: \S+\s+@5: \S+\s+@10: (\S+)", text)
