@@ -510,6 +510,9 @@ impl Validator {
             if let Some(w) = r.rank_scale {
                 self.positive_finite("refinement.rank_scale", w);
             }
+            if let Some(w) = r.back_rank_scale {
+                self.positive_finite("refinement.back_rank_scale", w);
+            }
             if 2 * r.edge_snap >= r.window {
                 self.err("refinement.edge_snap", format!("must be under half the window ({}), got {}", r.window, r.edge_snap));
             }

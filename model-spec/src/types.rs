@@ -252,6 +252,10 @@ pub struct Refinement {
     /// where it ranks the candidates against their map logits (absent: `scale`).
     #[serde(default)]
     pub rank_scale: Option<f64>,
+    /// The same weight in the matcher's back passes, which only check a forward match (the
+    /// mutual check's; absent: `rank_scale`). Not in the paper, like the ranking itself.
+    #[serde(default)]
+    pub back_rank_scale: Option<f64>,
     /// A window that stops at most this many pixels (of the refinement's features) short of
     /// an image edge is moved onto it, the same size (absent: 0, never): a match at the
     /// edge is otherwise out of reach of a window centred on the cell beside the edge's.
@@ -263,6 +267,11 @@ impl Refinement {
     /// The weight of the refinement logit in the candidates' ranking.
     pub fn rank_scale(&self) -> f64 {
         self.rank_scale.unwrap_or(self.scale)
+    }
+
+    /// That weight in the matcher's back passes.
+    pub fn back_rank_scale(&self) -> f64 {
+        self.back_rank_scale.unwrap_or(self.rank_scale())
     }
 }
 

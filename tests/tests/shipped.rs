@@ -242,6 +242,26 @@ fn mutual_check_on_a_pair_matched_with_itself() {
     }
 }
 
+/// `refinement.back_rank_scale` weighs the refinement logit in the back passes alone: the
+/// forward matches stay the default's to the bit, while the mutual check, which ranks each
+/// back-match's candidates with it, keeps another set.
+#[test]
+fn the_back_ranking_weight_moves_only_the_mutual_check() {
+    use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
+    let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
+    let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
+    let (spec, bytes) = default_model().unwrap();
+    let mut back = spec.clone();
+    back.refinement.back_rank_scale = Some(1.5);
+    let run = |spec: &sam_spec::Spec, mutual| Matcher::<f32>::from_bytes(spec, bytes, MatchOptions { mutual, prewarp: false, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
+    assert_eq!(run(&spec, false), run(&back, false));
+    let kept = |r: &sam_runtime::pipeline::Matches| r.matches.iter().map(|m| m.mutual == Some(true)).collect::<Vec<_>>();
+    let (a, b) = (kept(&run(&spec, true)), kept(&run(&back, true)));
+    let moved = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+    eprintln!("kept {} by the default's back ranking, {} with weight 1.5; {moved} queries differ", a.iter().filter(|&&x| x).count(), b.iter().filter(|&&x| x).count());
+    assert!(moved > 0);
+}
+
 /// The second check (`MatchOptions::retry_contexts`) only touches what the first check
 /// rejected: on a real pair, with the prewarp (whose choice of pass the second check must
 /// not sway, session 37), every match the first check keeps is the same with the second,

@@ -54,6 +54,7 @@ fn broken_specs_name_the_field() {
         ("scale = 0.0625", "scale = 0.0625\ncontexts = 17", "head.contexts"),
         ("window = 11", "window = 11\nedge_snap = 6", "refinement.edge_snap"),
         ("window = 11", "window = 11\nrank_scale = 0.0", "refinement.rank_scale"),
+        ("window = 11", "window = 11\nback_rank_scale = -1.5", "refinement.back_rank_scale"),
     ];
     for (from, to, field) in cases {
         let msg = rejected_field(&edit(from, to));

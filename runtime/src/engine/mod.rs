@@ -866,6 +866,13 @@ impl<E: Elem> Engine<E> {
     /// bound by memory). A window's result does not depend on the others: the same bits as
     /// batch by batch. Without refinement in the spec, nothing to do.
     pub fn refine_batch(&self, ws: &mut Workspace<E>, source: &EncodedImage<E>, target: &EncodedImage<E>, queries: &[[usize; 2]], out: &mut BatchMatches) -> Result<(), EngineError> {
+        self.refine_batch_ranked(ws, source, target, queries, out, self.spec.refinement.rank_scale())
+    }
+
+    /// [`refine_batch`](Self::refine_batch) with the refinement logit weighted by `rank`
+    /// in the ranking, not by `refinement.rank_scale` (the matcher's back passes:
+    /// `refinement.back_rank_scale`).
+    pub fn refine_batch_ranked(&self, ws: &mut Workspace<E>, source: &EncodedImage<E>, target: &EncodedImage<E>, queries: &[[usize; 2]], out: &mut BatchMatches, rank: f64) -> Result<(), EngineError> {
         if self.model.refinement.is_none() {
             return Ok(());
         }
@@ -902,7 +909,7 @@ impl<E: Elem> Engine<E> {
         ws.fine_s.resize(nc, 0.0);
         ops::refine(k, th, &source.refine, &target.refine, source.refine_width, target.refine_width, target.refine_height,
             s.refinement.fpn_channels, s.refinement_window(tx.max(ty)), s.refinement.edge_snap, &ws.fine_q, &ws.fine_c, max_norm.then(|| &target.refine_inv[..]), &mut ws.fine_r, &mut ws.fine_s, &mut ws.fine_o, &ws.stage);
-        let rs = s.refinement.rank_scale() as f32;
+        let rs = rank as f32;
         ws.ranked.clear();
         for i in 0..lq {
             // Candidates by map logit + `refinement.rank_scale` x refinement logit, highest

@@ -477,6 +477,13 @@ impl<E: Elem> Matcher<E> {
         Ok((Matches { matches, source_size: p.sizes[0], target_size: p.sizes[1] }, kept))
     }
 
+    /// The refinement logit's weight in the candidates' ranking: a back pass
+    /// (`reverse`) has its own.
+    fn rank(&self, reverse: bool) -> f64 {
+        let r = &self.engine.spec().refinement;
+        if reverse { r.back_rank_scale() } else { r.rank_scale() }
+    }
+
     /// Runs queries (network pixels) in shuffled batches of L; `reverse` swaps the roles.
     /// Every query's refinement candidates, `per` each in turn, best first.
     fn run(&mut self, queries: &[[usize; 2]], reverse: bool) -> Result<(usize, Vec<Candidate>), MatchError> {
@@ -503,10 +510,10 @@ impl<E: Elem> Matcher<E> {
         if gathered.is_empty() {
             return Ok((1, Vec::new()));
         }
-        let per = all.per_query;
+        let (per, rank) = (all.per_query, self.rank(reverse));
         let [a, b] = self.slots.map(|i| &self.enc[i]);
         let (s, t) = if reverse { (b, a) } else { (a, b) };
-        self.engine.refine_batch(&mut self.ws, s, t, &gathered, &mut all)?;
+        self.engine.refine_batch_ranked(&mut self.ws, s, t, &gathered, &mut all, rank)?;
         let mut res = vec![Candidate::default(); queries.len() * per];
         for (k, &i) in order.iter().enumerate() {
             res[i * per..(i + 1) * per].copy_from_slice(&all.candidates[k * per..(k + 1) * per]);
@@ -560,9 +567,10 @@ impl<E: Elem> Matcher<E> {
         }
         let mut all = BatchMatches::default();
         self.engine.candidates_from_maps(&mut self.ws, &self.enc[target], mean, &mut all)?;
+        let rank = self.rank(reverse);
         let [a, b] = self.slots.map(|i| &self.enc[i]);
         let (s, tg) = if reverse { (b, a) } else { (a, b) };
-        self.engine.refine_batch(&mut self.ws, s, tg, queries, &mut all)?;
+        self.engine.refine_batch_ranked(&mut self.ws, s, tg, queries, &mut all, rank)?;
         Ok((all.per_query, all.candidates))
     }
 
