@@ -65,6 +65,12 @@ fn linear(c: &mut Criterion) {
         let stage = PerThread::new(th.count(), Buf::new);
         g.throughput(Throughput::Elements((2 * m * n * k) as u64));
         g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::linear(&kern, &th, &lin, &x, k, m, &mut y, n, &stage)));
+        // bf16 products (`EngineOptions::bf16_products`), where the CPU has them.
+        if kern.bf16.native() {
+            let mut lb = lin.clone();
+            lb.use_bf16();
+            g.bench_function(BenchmarkId::new("engine bf16", name), |b| b.iter(|| ops::linear(&kern, &th, &lb, &x, k, m, &mut y, n, &stage)));
+        }
         let (xt, wt) = (Tensor::from_slice(&x, (m, k), &Device::Cpu).unwrap(), Tensor::from_slice(&w, (n, k), &Device::Cpu).unwrap());
         g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| xt.matmul(&wt.t().unwrap()).unwrap()));
     }

@@ -262,7 +262,7 @@ pub fn run<E: Elem>(spec: &Spec, source: &DynamicImage, target: &DynamicImage, o
     Ok(BenchReport {
         spec: spec.name.clone(),
         size: [ps.width, ps.height],
-        variant: E::DTYPE.into(),
+        variant: if opts.bf16_products { format!("{}+bf16", E::DTYPE) } else { E::DTYPE.into() },
         threads: eng.threads(),
         isa: eng.attention_kernel().to_string(),
         queries: q.len(),

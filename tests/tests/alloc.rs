@@ -33,11 +33,13 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn no_allocation_after_the_first_call() {
-    steady_state::<f32>();
-    steady_state::<sam_runtime::kernels::f16>();
+    steady_state::<f32>(false);
+    steady_state::<sam_runtime::kernels::f16>(false);
+    // The bf16 products' rounded activations live in a fixed thread-local block.
+    steady_state::<f32>(true);
 }
 
-fn steady_state<E: sam_runtime::kernels::Elem>() {
+fn steady_state<E: sam_runtime::kernels::Elem>(bf16_products: bool) {
     let mut spec = common::tiny_spec(192);
     // Re-ranking several refinement candidates too (its maps and candidate lists).
     spec.refinement.candidates = 3;
@@ -49,7 +51,7 @@ fn steady_state<E: sam_runtime::kernels::Elem>() {
     let ((s, sr), (t, tr)) = (load("homography/boat/1.png"), load("homography/boat/2.png"));
     let q: Vec<[usize; 2]> = (0..100).map(|i| [(i * 13) % s.width, (i * 7) % s.height]).collect();
     for threads in [1, 2] {
-        let eng = Engine::<E>::new(&spec, &w, &EngineOptions { threads, ..Default::default() }).unwrap();
+        let eng = Engine::<E>::new(&spec, &w, &EngineOptions { threads, bf16_products, ..Default::default() }).unwrap();
         let mut ws = eng.workspace();
         let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
         let mut out = BatchMatches::default();
@@ -70,7 +72,7 @@ fn steady_state<E: sam_runtime::kernels::Elem>() {
         let before = ALLOCS.load(Ordering::SeqCst);
         run(&mut es, &mut et, &mut out);
         let during = ALLOCS.load(Ordering::SeqCst) - before;
-        assert_eq!(during, 0, "{} {threads} threads: {during} allocations in steady state", E::DTYPE);
+        assert_eq!(during, 0, "{} (bf16 products {bf16_products}) {threads} threads: {during} allocations in steady state", E::DTYPE);
         assert_eq!(out, first, "same inputs, same matches");
     }
 }

@@ -32,7 +32,7 @@ struct Run {
 
 #[allow(clippy::too_many_arguments)]
 fn run_engine(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, direct_conv: bool, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run {
-    let eng = Engine::<f32>::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv }).unwrap();
+    let eng = Engine::<f32>::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv, ..Default::default() }).unwrap();
     let mut ws = eng.workspace();
     let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
     eng.encode(s, &mut ws, &mut es).unwrap();
@@ -154,7 +154,7 @@ fn a_finer_refinement_input_matches_the_reference() {
     let wm: Vec<Vec<f32>> = ro.window_ranks.as_ref().unwrap().to_vec2().unwrap();
     assert_eq!(wm[0].len(), 27 * 27);
     for isa in Isa::available() {
-        let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, direct_conv: false }).unwrap();
+        let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, ..Default::default() }).unwrap();
         let mut ws = eng.workspace();
         let (es, mut et) = (encode_as_matcher(&eng, &mut ws, &s, Some(&sr)), encode_as_matcher(&eng, &mut ws, &t, Some(&tr)));
         let mut out = BatchMatches::default();
@@ -255,7 +255,7 @@ fn reranked_candidates_match_the_reference() {
         let argmax: Vec<u32> = ro.maps.argmax(candle_core::D::Minus1).unwrap().to_vec1().unwrap();
         let moved = (0..q.len()).filter(|&i| ro.cells[i] != argmax[i] as usize).count();
         for isa in Isa::available() {
-            let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, direct_conv: false }).unwrap();
+            let eng = Engine::<f32>::new(&spec, &w, &EngineOptions { isa: Some(isa), threads: 2, ..Default::default() }).unwrap();
             let mut ws = eng.workspace();
             let (es, mut et) = (encode_as_matcher(&eng, &mut ws, &s, sr.as_ref()), encode_as_matcher(&eng, &mut ws, &t, tr.as_ref()));
             let mut out = BatchMatches::default();
@@ -336,7 +336,7 @@ fn bad_queries_and_inputs_are_typed_errors() {
 fn shipped_specs_run_their_generated_kernels() {
     for name in ["sam", "sam-tiny"] {
         let spec = Spec::shipped(name).unwrap();
-        let eng = Engine::<f32>::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, direct_conv: false }).unwrap();
+        let eng = Engine::<f32>::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, ..Default::default() }).unwrap();
         assert_eq!(eng.compiled(), Some(name));
         assert_eq!(eng.attention_kernel(), "attn_online_f32_d32__scalar");
         let best = Engine::<f32>::new(&spec, &weights::init(&spec, 1), &EngineOptions::default()).unwrap();

@@ -3,7 +3,8 @@
 //! conversion (`*_const`: its plain `from_f32`/`to_f32` use the CPU's F16C where there is
 //! one, the instruction the SIMD paths use) (bit-exact); the half-panel GEMM against the f32 GEMM on the widened panel
 //! (bit-exact: widening is exact); the generated f16 kernels against the generic ones; the
-//! whole sam-tiny graph against the f32 engine within the tolerances of `tolerances.rs`.
+//! whole sam-tiny graph against the f32 engine within the tolerances of `tolerances.rs`,
+//! and so is the f32 engine with bf16 products (`EngineOptions::bf16_products`).
 
 #![allow(clippy::needless_range_loop)]
 
@@ -18,7 +19,7 @@ use sam_runtime::pipeline::{load_image, prepare, Prepared};
 use sam_runtime::weights::{self, SplitMix};
 use sam_spec::{Spec, WindowArgmax};
 
-use common::tolerances::{F16_MAP_REL, F16_WINDOW_REL};
+use common::tolerances::{BF16_MAP_REL, BF16_WINDOW_REL, F16_MAP_REL, F16_WINDOW_REL};
 
 fn rand(n: usize, rng: &mut SplitMix, scale: f32) -> Vec<f32> {
     (0..n).map(|_| rng.normal() as f32 * scale).collect()
@@ -122,7 +123,7 @@ fn generated_f16_attention_is_bit_identical_to_the_generic_kernel() {
 fn shipped_specs_compile_an_f16_variant() {
     for name in ["sam", "sam-tiny"] {
         let spec = Spec::shipped(name).unwrap();
-        let eng = Engine::<f16>::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, direct_conv: false }).unwrap();
+        let eng = Engine::<f16>::new(&spec, &weights::init(&spec, 1), &EngineOptions { isa: Some(Isa::Scalar), threads: 1, ..Default::default() }).unwrap();
         assert_eq!((eng.compiled(), eng.attention_kernel(), eng.dtype()), (Some(name), "attn_online_f16_d32__scalar", "f16"));
     }
 }
@@ -178,8 +179,9 @@ struct Run<E> {
     bytes: (usize, usize),
 }
 
-fn run<E: Elem>(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run<E> {
-    let eng = Engine::<E>::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv: false }).unwrap();
+#[allow(clippy::too_many_arguments)]
+fn run<E: Elem>(spec: &Spec, w: &weights::Weights, isa: Isa, threads: usize, bf16_products: bool, s: &Prepared, t: &Prepared, q: &[[usize; 2]]) -> Run<E> {
+    let eng = Engine::<E>::new(spec, w, &EngineOptions { isa: Some(isa), threads, direct_conv: false, bf16_products }).unwrap();
     let mut ws = eng.workspace();
     let (mut es, mut et) = (EncodedImage::default(), EncodedImage::default());
     eng.encode(s, &mut ws, &mut es).unwrap();
@@ -223,8 +225,29 @@ fn window_gap(r: &Run<f32>, spec: &Spec, q: [usize; 2], centre: [f32; 2]) -> f32
 #[test]
 fn f16_engine_agrees_with_f32_and_halves_the_memory() {
     let spec = common::tiny_spec(192);
-    let (wr, ar) = agree(&spec, 21, ("homography/graf/1.png", "homography/graf/2.png"), (220, 160, 320, 240));
+    let (wr, ar) = agree(&spec, 21, ("homography/graf/1.png", "homography/graf/2.png"), (220, 160, 320, 240), Half::F16);
     assert!(wr < 0.52 && ar < 0.55, "f16 memory is not about half: weights {wr:.3}, activations {ar:.3}");
+}
+
+/// `EngineOptions::bf16_products` (the linear layers' products in bf16) against the plain
+/// f32 engine, within bf16's tolerances; its linear weights take half the memory.
+#[test]
+fn bf16_products_agree_with_f32() {
+    let spec = common::tiny_spec(192);
+    let (wr, _) = agree(&spec, 21, ("homography/graf/1.png", "homography/graf/2.png"), (220, 160, 320, 240), Half::Bf16Products);
+    assert!(wr < 0.9, "bf16 weights take {wr:.3} of f32's");
+    for (_, spec) in common::tiny_ablations() {
+        agree(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192), Half::Bf16Products);
+    }
+}
+
+/// What [`agree`] compares with the f32 engine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Half {
+    /// The f16 variant.
+    F16,
+    /// The f32 variant with `bf16_products`.
+    Bf16Products,
 }
 
 #[test]
@@ -232,13 +255,17 @@ fn f16_ablation_variants_agree_with_f32() {
     // Dense masks, the positional encoding added, no latents / output CA / refinement:
     // the other data paths.
     for (_, spec) in common::tiny_ablations() {
-        agree(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+        agree(&spec, 4, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192), Half::F16);
     }
 }
 
-/// f16 against f32 on one pair, every ISA; returns the f16 / f32 memory ratios (weights,
-/// activations).
-fn agree(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u32, u32, u32, u32)) -> (f64, f64) {
+/// f16 (or bf16 products) against f32 on one pair, every ISA; returns the memory ratios to
+/// f32 (weights, activations).
+fn agree(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u32, u32, u32, u32), how: Half) -> (f64, f64) {
+    let (map_rel, window_rel) = match how {
+        Half::F16 => (F16_MAP_REL, F16_WINDOW_REL),
+        Half::Bf16Products => (BF16_MAP_REL, BF16_WINDOW_REL),
+    };
     // The map's own argmax, so that only near-ties of the map may differ (re-ranking
     // candidates by map + window logits is checked against the reference in engine.rs).
     let mut one = spec.clone();
@@ -248,47 +275,58 @@ fn agree(spec: &Spec, seed: u64, pair: (&str, &str), crop: (u32, u32, u32, u32))
     let s = prepared(spec, pair.0, crop);
     let t = prepared(spec, pair.1, crop);
     let q: Vec<[usize; 2]> = (0..spec.latent.queries).map(|i| [(i * 37 + 5) % s.width, (i * 23 + 3) % s.height]).collect();
+    // Matches, maps and memory of the half side.
+    let half = |isa, threads| match how {
+        Half::F16 => {
+            let r = run::<f16>(spec, &w, isa, threads, false, &s, &t, &q);
+            (r.matches, r.maps, r.bytes)
+        }
+        Half::Bf16Products => {
+            let r = run::<f32>(spec, &w, isa, threads, true, &s, &t, &q);
+            (r.matches, r.maps, r.bytes)
+        }
+    };
     let mut ratios = (0.0, 0.0);
     for isa in Isa::available() {
-        let rf = run::<f32>(spec, &w, isa, 2, &s, &t, &q);
-        let rh = run::<f16>(spec, &w, isa, 2, &s, &t, &q);
+        let rf = run::<f32>(spec, &w, isa, 2, false, &s, &t, &q);
+        let (rh_matches, rh_maps, rh_bytes) = half(isa, 2);
         let tn = rf.tgt.tokens_len();
         // Relative to the largest map value: unnormalised tokens (no output cross-attention)
         // give larger scores and proportionally larger rounding.
         let scale = rf.maps.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let worst = rf.maps.iter().zip(&rh.maps).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) / scale;
+        let worst = rf.maps.iter().zip(&rh_maps).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) / scale;
         let (mut agree, mut refined_same, mut worst_gap) = (0, 0, 0f32);
         for i in 0..q.len() {
-            let (cf, ch) = (rf.matches.cells[i], rh.matches.cells[i]);
+            let (cf, ch) = (rf.matches.cells[i], rh_matches.cells[i]);
             let row = &rf.maps[i * tn..(i + 1) * tn];
             if cf != ch {
                 // Only a near-tie of the f32 map may flip the argmax.
-                assert!(row[cf] - row[ch] < F16_MAP_REL * scale, "{isa:?} query {i}: argmax {ch} vs f32 {cf} (gap {} of {scale})", row[cf] - row[ch]);
+                assert!(row[cf] - row[ch] < map_rel * scale, "{isa:?} query {i}: argmax {ch} vs f32 {cf} (gap {} of {scale})", row[cf] - row[ch]);
                 continue;
             }
             agree += 1;
-            let (a, b) = (rf.matches.refined[i], rh.matches.refined[i]);
+            let (a, b) = (rf.matches.refined[i], rh_matches.refined[i]);
             if a == b {
                 refined_same += 1;
             } else {
                 let gap = window_gap(&rf, spec, q[i], rf.matches.coarse[i]);
                 worst_gap = worst_gap.max(gap);
-                assert!(gap < F16_WINDOW_REL, "{isa:?} query {i}: refined {b:?} vs f32 {a:?}, f32 window gap {gap} (relative)");
+                assert!(gap < window_rel, "{isa:?} query {i}: refined {b:?} vs f32 {a:?}, f32 window gap {gap} (relative)");
             }
         }
-        ratios = (rh.bytes.0 as f64 / rf.bytes.0 as f64, rh.bytes.1 as f64 / rf.bytes.1 as f64);
+        ratios = (rh_bytes.0 as f64 / rf.bytes.0 as f64, rh_bytes.1 as f64 / rf.bytes.1 as f64);
         eprintln!(
-            "{} {isa:?}: worst map diff {worst:e} of the largest |value| {scale:e}, argmax agree {agree}/{}, refined same {refined_same}/{agree} (largest relative f32 window gap at a difference {worst_gap:e}); memory f16/f32: weights {:.3}, activations {:.3}",
+            "{} {how:?} {isa:?}: worst map diff {worst:e} of the largest |value| {scale:e}, argmax agree {agree}/{}, refined same {refined_same}/{agree} (largest relative f32 window gap at a difference {worst_gap:e}); memory {how:?}/f32: weights {:.3}, activations {:.3}",
             spec.name,
             q.len(),
             ratios.0,
             ratios.1
         );
-        assert!(worst < F16_MAP_REL, "{isa:?}: maps differ by {worst} of the largest value");
+        assert!(worst < map_rel, "{isa:?}: maps differ by {worst} of the largest value");
         assert!(agree * 10 >= q.len() * 9, "{isa:?}: only {agree} argmax agree");
         // Bit-identical for another thread count.
-        let r1 = run::<f16>(spec, &w, isa, 1, &s, &t, &q);
-        assert_eq!((r1.matches, r1.maps), (rh.matches, rh.maps), "{isa:?}: 1 vs 2 threads");
+        let (m1, maps1, _) = half(isa, 1);
+        assert!(m1 == rh_matches && maps1 == rh_maps, "{how:?} {isa:?}: 1 vs 2 threads");
     }
     ratios
 }

@@ -83,6 +83,80 @@ fn gemm_edge_shapes_on_every_isa() {
     }
 }
 
+/// The bf16-product GEMM (`EngineOptions::bf16_products`) on the same edge shapes, against
+/// an f64 reference of its rounded operands (the rounding is the one difference it may
+/// have from f32; its sums stay f32), for the scalar oracle and this CPU's path; and the
+/// AVX512-BF16 path bit-exact against the oracle, which sums in `vdpbf16ps`'s order.
+#[test]
+fn bf16_gemm_edge_shapes_against_the_rounded_operands() {
+    use sam_runtime::kernels::bf16::{round, widen, Bf16Gemm, Bf16Panels, NR};
+    let shapes = [
+        (1, 1, 1), (1, 33, 7), (7, 1, 5), (8, 32, 32), (9, 33, 17), (13, 16, 1), (6, 16, 300),
+        (97, 65, 257), (100, 31, 513), (1, 1024, 256), (200, 256, 128), (5, 0, 3), (0, 5, 3), (3, 5, 0),
+    ];
+    let (oracle, here) = (Bf16Gemm::scalar(), Bf16Gemm::detect());
+    let mut worst = 0f64;
+    for (i, &(m, n, k)) in shapes.iter().enumerate() {
+        let (a, b) = (random(m * k, 40 + i as u64), random(k * n, 80 + i as u64));
+        // The f32 panels of some other tile width, as the engine hands them over.
+        let nr = 16;
+        let mut f32p = vec![0f32; packed_len(k, n, nr)];
+        pack_b(&mut f32p, &b, k, n, n, nr);
+        let panels = Bf16Panels::from_panels(|j| f32p[j], k, n, nr);
+        assert_eq!(panels.data.len(), n.div_ceil(NR) * k.div_ceil(2) * NR);
+        let r = |x: f32| widen(round(x)) as f64;
+        let want: Vec<f64> = (0..m * n).map(|e| (0..k).map(|kk| r(a[e / n * k + kk]) * r(b[kk * n + e % n])).sum()).collect();
+        let ldc = n + 3;
+        let mut outs = Vec::new();
+        for g in [oracle, here] {
+            let mut c = vec![7.0f32; m * ldc];
+            g.run(m, &a, k, &panels, &mut c, ldc, false);
+            let scale = (k as f64).sqrt().max(1.0);
+            for e in 0..m * n {
+                let (got, w) = (c[e / n * ldc + e % n] as f64, want[e]);
+                worst = worst.max((got - w).abs() / (1.0 + w.abs()) / scale);
+                assert!((got - w).abs() <= GEMM_REL_PER_SQRT_K * scale * (1.0 + w.abs()), "{g:?} {m}x{n}x{k} at {e}: {got} vs {w}");
+            }
+            for row in 0..m {
+                assert!(c[row * ldc + n..(row + 1) * ldc].iter().all(|&v| v == 7.0), "{g:?} wrote past n");
+            }
+            let once = c.clone();
+            g.run(m, &a, k, &panels, &mut c, ldc, true);
+            for e in 0..m * n {
+                let (x, y) = (c[e / n * ldc + e % n], once[e / n * ldc + e % n]);
+                assert!((x - 2.0 * y).abs() <= 1e-5 * (1.0 + y.abs()), "{g:?} accumulate {m}x{n}x{k}");
+            }
+            outs.push(c);
+        }
+        assert!(outs[0].iter().zip(&outs[1]).all(|(x, y)| x.to_bits() == y.to_bits()), "{here:?} differs from the oracle at {m}x{n}x{k}");
+    }
+    eprintln!("{here:?} (and the oracle): worst bf16 GEMM error against its rounded operands {worst:.2e} (relative to 1+|c|, per sqrt(k))");
+}
+
+/// bf16 rounding, hand-derived: to nearest, ties to even; subnormals to signed zero;
+/// infinities kept, NaN quiet; overflow past the largest bf16 to infinity. The SIMD
+/// rounding equals it bit for bit on a sweep of every 65,537th f32 and those cases.
+#[test]
+fn bf16_rounding() {
+    use sam_runtime::kernels::bf16::{round, Bf16Gemm};
+    let cases = [
+        (1.0f32, 0x3f80u16), (f32::from_bits(0x3f80_8000), 0x3f80), (f32::from_bits(0x3f81_8000), 0x3f82),
+        (f32::from_bits(0x3f80_8001), 0x3f81), (-1.5, 0xbfc0), (f32::from_bits(0x0000_1234), 0), (f32::from_bits(0x8040_0000), 0x8000),
+        (f32::INFINITY, 0x7f80), (f32::NEG_INFINITY, 0xff80), (f32::MAX, 0x7f80), (f32::from_bits(0x7f80_0001), 0x7fc0),
+    ];
+    for (x, want) in cases {
+        assert_eq!(round(x), want, "round({x:e} = {:#x})", x.to_bits());
+    }
+    let mut xs: Vec<f32> = (0..=u32::MAX / 65_537).map(|i| f32::from_bits(i.wrapping_mul(65_537))).collect();
+    xs.extend(cases.iter().map(|c| c.0));
+    let mut got = vec![0u16; xs.len()];
+    // SAFETY: got holds xs.len() values; the function matches this CPU (`detect`).
+    unsafe { (Bf16Gemm::detect().round)(xs.as_ptr(), got.as_mut_ptr(), xs.len()) };
+    for (x, g) in xs.iter().zip(&got) {
+        assert_eq!(*g, round(*x), "{x:e} = {:#x}", x.to_bits());
+    }
+}
+
 /// Grouped GEMM (the convolution's in-place kernel rows): `C = Σ_g A_g · B_g` with row
 /// blocks `A_g` `gstride` apart, rows `lda` apart, against the f64 reference of the
 /// gathered matrix. Shapes: the 7×7 stem's 7 groups of 21, 3×3 kernel rows of 192, groups

@@ -69,6 +69,10 @@ struct BenchArgs {
     /// f32, or f16 (half storage of weights and activations; built with `--features f16`).
     #[arg(long, default_value = "f32")]
     variant: String,
+    /// The linear layers multiply in bf16 (`EngineOptions::bf16_products`; fast on CPUs
+    /// with AVX512-BF16, its scalar oracle elsewhere); reported as variant `f32+bf16`.
+    #[arg(long)]
+    bf16_products: bool,
     #[arg(long)]
     json: Option<PathBuf>,
     /// Timed repetitions (after one warm-up) of each side.
@@ -776,7 +780,7 @@ fn bench_cmd(a: BenchArgs) -> Result<(), String> {
         let img = sam_runtime::pipeline::load_image(data.join(f)).map_err(|e| e.to_string())?;
         Ok(img.resize_exact(w, h, image::imageops::FilterType::Triangle))
     };
-    let opts = sam_runtime::engine::EngineOptions { threads: a.threads, ..Default::default() };
+    let opts = sam_runtime::engine::EngineOptions { threads: a.threads, bf16_products: a.bf16_products, ..Default::default() };
     let (src, tgt) = (load("1.png")?, load("2.png")?);
     let r = match a.variant.as_str() {
         "f16" => sam_runtime::bench::run::<sam_runtime::kernels::f16>(&spec, &src, &tgt, &opts, a.reps, !a.no_reference)?,

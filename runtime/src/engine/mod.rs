@@ -106,6 +106,11 @@ pub struct EngineOptions {
     /// Direct (implicit-GEMM) convolution everywhere instead of Winograd F(4×4, 3×3) for
     /// 3×3 stride-1 convolutions.
     pub direct_conv: bool,
+    /// The linear layers multiply in bf16 (both operands rounded to bfloat16, sums in
+    /// f32), convolutions and attention staying as they are: on a CPU with AVX512-BF16
+    /// about twice the f32 GEMM's rate; elsewhere its scalar oracle, far slower. Not
+    /// the f16 variant's precision: bf16 keeps 8 significant bits to half's 11.
+    pub bf16_products: bool,
 }
 
 /// A spec compiled onto one ISA's kernels with its weights packed, storing weights and
@@ -296,7 +301,10 @@ impl<E: Elem> Engine<E> {
         let isa = opts.isa.unwrap_or_else(Isa::detect);
         let mut kern = isa.kernels().ok_or(EngineError::Isa(isa))?;
         let th = Threads::new(opts.threads).map_err(EngineError::Threads)?;
-        let model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
+        let mut model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
+        if opts.bf16_products {
+            model.use_bf16();
+        }
         let sizes = sam_spec::StaticSizes::of(spec);
         let found = E::compiled().iter().find(|c| c.sizes == sizes);
         let sk = found.map_or_else(SpecKernels::generic, |c| (c.kernels)(isa));

@@ -60,14 +60,18 @@ pub fn linear_rows<W: Elem, X: Elem, Y: Elem>(kern: &Kernels, lin: &Linear<W>, x
     };
     let add_bias = |row: &mut [f32]| row.iter_mut().zip(&lin.bias).for_each(|(v, b)| *v += b);
     let gemm = (kern.linear_gemm)(k, kern.gemm);
+    let run = |c: &mut [f32], ldc: usize| match &lin.bf16 {
+        Some(b) => kern.bf16.run(m, a, lda, b, c, ldc, false),
+        None => gemm.run(m, a, lda, lin.panels(), c, ldc, false),
+    };
     match Y::as_f32_mut(y) {
         Some(yf) => {
-            gemm.run(m, a, lda, lin.panels(), yf, ldy, false);
+            run(yf, ldy);
             (0..m).for_each(|r| add_bias(&mut yf[r * ldy..r * ldy + n]));
         }
         None => {
             let c = &mut cbuf[..m * n];
-            gemm.run(m, a, lda, lin.panels(), c, n, false);
+            run(c, n);
             for (r, row) in c.chunks_exact_mut(n).enumerate() {
                 add_bias(row);
                 Y::store(kern, row, &mut y[r * ldy..r * ldy + n]);

@@ -3,6 +3,7 @@
 
 use sam_spec::{Cnn as CnnSpec, Layout, Mask, NormKind, Spec, Stage, BLOCK_NAMES};
 
+use crate::kernels::bf16::Bf16Panels;
 use crate::kernels::{pack_b, pack_b_transposed, packed_len, Buf, Elem, Panels};
 use crate::weights::Weights;
 
@@ -21,6 +22,9 @@ pub struct Linear<W = f32> {
     pub n: usize,
     pub nr: usize,
     pub bias: Vec<f32>,
+    /// The weights as bf16 pairs, with `EngineOptions::bf16_products` (then `packed` is
+    /// empty: the layer multiplies in bf16 alone).
+    pub bf16: Option<Bf16Panels>,
 }
 
 impl<W: Elem> Linear<W> {
@@ -33,7 +37,7 @@ impl<W: Elem> Linear<W> {
 
     /// From f32 panels, rounded to the storage type once.
     pub fn from_packed(packed: &[f32], k: usize, n: usize, nr: usize, bias: Vec<f32>) -> Self {
-        Linear { packed: packed.iter().map(|&v| W::from_f32(v)).collect(), k, n, nr, bias }
+        Linear { packed: packed.iter().map(|&v| W::from_f32(v)).collect(), k, n, nr, bias, bf16: None }
     }
 
     pub fn load(w: &Weights, p: &str, nr: usize, scale: f32) -> Self {
@@ -45,6 +49,14 @@ impl<W: Elem> Linear<W> {
 
     pub fn panels(&self) -> Panels<'_, W> {
         Panels::new(&self.packed, self.k, self.n, self.nr)
+    }
+
+    /// Repacks the weights as bf16 pairs (from the stored values: f16 ones are rounded
+    /// twice) and drops the panels.
+    pub fn use_bf16(&mut self) {
+        let p = &self.packed;
+        self.bf16 = Some(Bf16Panels::from_panels(|i| p[i].to_f32(), self.k, self.n, self.nr));
+        self.packed = Buf::new();
     }
 }
 
@@ -318,6 +330,24 @@ impl<W: Elem> Model<W> {
         v
     }
 
+    /// [`Linear::use_bf16`] on every linear layer (convolutions excluded).
+    pub fn use_bf16(&mut self) {
+        let attns = self.input_ca.iter_mut().chain(&mut self.self_layers).chain(self.output_ca.iter_mut());
+        let mut v: Vec<&mut Linear<W>> = self.positional.iter_mut().collect();
+        for a in attns {
+            v.extend([&mut a.q, &mut a.k]);
+            let mut sl = vec![&mut a.v, &mut a.o];
+            if let Some(m) = &mut a.mlp {
+                sl.extend([&mut m.up, &mut m.down]);
+            }
+            v.extend(sl.into_iter().flat_map(|s| s.halves.iter_mut().map(|h| &mut h.lin)));
+        }
+        if let Some((_, lat)) = &mut self.refinement {
+            v.extend(lat);
+        }
+        v.into_iter().for_each(Linear::use_bf16);
+    }
+
     /// The largest `k + n` of any linear layer: the staging it needs per row.
     pub fn widest_linear(&self) -> usize {
         self.linears().iter().map(|l| l.k + l.n).max().unwrap_or(0)
@@ -325,7 +355,7 @@ impl<W: Elem> Model<W> {
 
     /// Bytes of every packed weight, bias and norm parameter.
     pub fn bytes(&self) -> usize {
-        let lin = |l: &Linear<W>| l.packed.len() * std::mem::size_of::<W>() + l.bias.len() * 4;
+        let lin = |l: &Linear<W>| l.packed.len() * std::mem::size_of::<W>() + l.bias.len() * 4 + l.bf16.as_ref().map_or(0, |b| b.data.len() * 4);
         let conv = |c: &Conv<W>| lin(&c.lin) + c.wino.as_ref().map_or(0, |w| w.bytes());
         let cnn = |c: &Cnn<W>| -> usize {
             c.layers

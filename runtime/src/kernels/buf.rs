@@ -25,6 +25,8 @@ struct Line([u8; 64]);
 pub unsafe trait Zeroed: Copy + 'static {}
 // SAFETY: IEEE floats: all-zero bytes are 0.0, any bits are a valid value.
 unsafe impl Zeroed for f32 {}
+// SAFETY: any bits are a u32 (bf16 pairs).
+unsafe impl Zeroed for u32 {}
 // SAFETY: as f32.
 unsafe impl Zeroed for f16 {}
 

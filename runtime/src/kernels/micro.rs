@@ -275,6 +275,12 @@ pub mod avx512 {
                 }
             }
         }
+        store(&t, c, ldc, cols, acc);
+    }
+
+    /// A tile's rows of 32 sums into `c` (added to it with `acc`), its first `cols` columns.
+    #[target_feature(enable = "avx512f")]
+    pub(crate) unsafe fn store(t: &[[__m512; 2]], c: *mut f32, ldc: usize, cols: usize, acc: bool) {
         let m0: __mmask16 = if cols >= 16 { 0xffff } else { ((1u32 << cols) - 1) as u16 };
         let m1: __mmask16 = if cols >= 32 { 0xffff } else if cols > 16 { ((1u32 << (cols - 16)) - 1) as u16 } else { 0 };
         for (r, row) in t.iter().enumerate() {

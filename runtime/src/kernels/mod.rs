@@ -2,6 +2,7 @@
 //! AVX-512 paths; the instruction set is chosen once, when an engine is built, as a table
 //! of function pointers ([`Kernels`]), never in the hot path. Names say op, dtype and ISA.
 
+pub mod bf16;
 pub mod buf;
 pub mod elem;
 pub mod elementwise;
@@ -63,6 +64,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, kernel_g: micro::scalar::kernel_g, kernel_gh: micro::scalar::kernel_gh, h2f: elem::h2f__scalar },
                 linear_gemm: gemm::any_depth,
+                bf16: bf16::Bf16Gemm::scalar(),
                 conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
@@ -80,6 +82,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, kernel_g: micro::avx2::kernel_g, kernel_gh: micro::avx2::kernel_gh, h2f: elem::h2f__avx2 },
                 linear_gemm: gemm::any_depth,
+                bf16: bf16::Bf16Gemm::scalar(),
                 conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
@@ -97,6 +100,7 @@ impl Isa {
                 isa: self,
                 gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, kernel_g: micro::avx512::kernel_g, kernel_gh: micro::avx512::kernel_gh, h2f: elem::h2f__avx512 },
                 linear_gemm: gemm::any_depth,
+                bf16: bf16::Bf16Gemm::detect(),
                 conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
@@ -123,6 +127,9 @@ pub struct Kernels {
     /// The GEMM a linear layer of depth `k` runs: `gemm` itself, or (set by an engine
     /// from its spec's generated kernels) a tile with that depth fixed at compile time.
     pub linear_gemm: fn(usize, Gemm) -> Gemm,
+    /// The linear layers' GEMM with bf16 products (`EngineOptions::bf16_products`): on
+    /// AVX-512 CPUs with BF16 its own kernel, elsewhere the scalar oracle.
+    pub bf16: bf16::Bf16Gemm,
     /// The same for a convolution's GEMM depth (a kernel row, a window or `cin`).
     pub conv_gemm: fn(usize, Gemm) -> Gemm,
     /// `x[i] = exp(x[i] - max)`, returns the sum.

@@ -42,6 +42,13 @@ pub const F16_MAP_REL: f32 = 1e-2;
 /// ablation; 2.2e-4 with the dot).
 pub const F16_WINDOW_REL: f32 = 2e-3;
 
+/// `EngineOptions::bf16_products` vs the f32 engine, as `F16_MAP_REL` and
+/// `F16_WINDOW_REL` (bf16 keeps 8 significant bits, half 11). Worst observed: map 6.4e-3
+/// (sam-tiny), window gap at a difference 2.5e-4 (the ablations). The SIMD bf16 GEMM equals
+/// its scalar oracle bit for bit (`tests/kernels.rs`), so it has no entry of its own.
+pub const BF16_MAP_REL: f32 = 2e-2;
+pub const BF16_WINDOW_REL: f32 = 2e-3;
+
 /// FPN upsample + add (nearest, bilinear) and the reference's bilinear form vs candle's
 /// ops, absolute (operands of unit scale); nearest is exact. Worst observed (300 cases):
 /// 9.5e-7 (engine bilinear), 4.8e-7 (reference bilinear).
