@@ -37,6 +37,7 @@ fn no_allocation_after_the_first_call() {
     steady_state::<sam_runtime::kernels::f16>(false);
     // The bf16 products' rounded activations live in a fixed thread-local block.
     steady_state::<f32>(true);
+    steady_state::<sam_runtime::kernels::f16>(true);
 }
 
 fn steady_state<E: sam_runtime::kernels::Elem>(bf16_products: bool) {

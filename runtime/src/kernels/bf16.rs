@@ -1,6 +1,6 @@
 //! bf16 products, f32 sums: the linear layers' GEMM with both operands rounded to bfloat16
 //! (`EngineOptions::bf16_products`). On AVX512-BF16 (`vdpbf16ps`: 32 products of bf16
-//! pairs summed into 16 f32 lanes a instruction) it runs at about twice the f32 tile's
+//! pairs summed into 16 f32 lanes per instruction) it runs at about twice the f32 tile's
 //! rate (`examples/bf16_gemm`, `docs/PERFORMANCE.md`); elsewhere the scalar oracle, which
 //! sums in the same order, runs instead (slowly: it exists to check the SIMD path).
 //!
@@ -63,12 +63,6 @@ impl Bf16Panels {
             }
         }
         Bf16Panels { data, k, n }
-    }
-
-    /// Pair row `j` of panel `p`.
-    fn row(&self, p: usize, j: usize) -> &[u32] {
-        let kp = self.k.div_ceil(2);
-        &self.data[(p * kp + j) * NR..(p * kp + j + 1) * NR]
     }
 }
 
@@ -150,7 +144,9 @@ impl Bf16Gemm {
                 }
                 for p in 0..n.div_ceil(NR) {
                     let cols = NR.min(n - p * NR);
-                    let panel = b.row(p, k0 / 2).as_ptr();
+                    // Pair row k0 / 2 of panel p, a pointer into all of the data (the tile
+                    // reads kcp rows on from it).
+                    let panel = b.data.as_ptr().wrapping_add((p * kp + k0 / 2) * NR);
                     let mut r = m0;
                     while r < m1 {
                         let rows = self.mr.min(m1 - r);
@@ -198,7 +194,7 @@ mod avx512 {
     use super::{MR, NR};
     use std::arch::x86_64::*;
 
-    /// [`super::round`] sixteen at a time (`vcvtne2ps2bf16`, round to nearest even).
+    /// [`super::round`] 32 at a time (`vcvtne2ps2bf16`), the tail by the scalar rounding.
     #[target_feature(enable = "avx512f,avx512bf16")]
     pub unsafe fn round_n(src: *const f32, dst: *mut u16, n: usize) {
         let mut i = 0;
