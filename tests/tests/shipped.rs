@@ -201,21 +201,18 @@ fn prewarp_finds_a_pair_at_a_third_of_the_scale() {
 }
 
 /// Issue 4 asks that the mutual check keep every match of a pair matched with itself.
-/// With sam-tiny's max-norm window argmax, whose best pixel for a query's own feature is
-/// that pixel, and its windows ranked by that score, the shipped model keeps 1279 of
-/// graf's 1280 (`models/README.md`, session 30: the one left, (740, 560), matches its own
-/// pixel, but its back-match, in another batch, ranks another point of the line it lies
-/// on first: session 32), so this pins 99 in 100, and the kept ones right. The same weights
-/// keep every match of graf and boat with the windows ranked mostly by their max-norm score
-/// (`refinement.rank_scale` 1.5) and windows 1 or 2 pixels short of an edge moved onto it
-/// (`refinement.edge_snap`, which the first column's queries need), either with each
-/// query's map the mean over four batch contexts (`head.contexts`, session 34's C4) or
-/// with the queries the first check rejects checked again over two, in each pass
-/// (`MatchOptions::retry_contexts`, session 37's RT5); a back-match then replays its
-/// forward match instead of a coin flip that its batch decides. Neither is the default:
-/// both fit homographies worse (C4 in session 35, RT5 in session 38). The paper's dot
-/// argmax on the shipped weights keeps 1166 (a neighbour whose feature is larger along the
-/// query's wins the window): nine in ten.
+/// Under the default (since session 40) the shipped model keeps every match of graf and
+/// boat: sam-tiny's max-norm window argmax, whose best pixel for a query's own feature is
+/// that pixel; windows 1 or 2 pixels short of an edge moved onto it
+/// (`refinement.edge_snap`, which the first column's queries need); back passes that rank
+/// their windows mostly by the max-norm score (`refinement.back_rank_scale`); and the
+/// queries the first check rejects checked again over two batch contexts at 1 px
+/// (`MatchOptions::retry_contexts`, `retry_px`), where a back-match replays its forward
+/// match instead of a coin flip that its batch decides. Without the second check it keeps
+/// 99 in 100. Each query's map the mean over four contexts (`head.contexts`, session 34's
+/// C4, with `refinement.rank_scale` 1.5) keeps every match too. The paper's dot argmax
+/// on the shipped weights keeps 1166 of graf's (a neighbour whose feature is larger along
+/// the query's wins the window): nine in ten.
 #[test]
 fn mutual_check_on_a_pair_matched_with_itself() {
     use sam_runtime::pipeline::{default_model, MatchOptions, Matcher};
@@ -225,12 +222,12 @@ fn mutual_check_on_a_pair_matched_with_itself() {
     assert_eq!(spec.refinement.argmax, WindowArgmax::MaxNorm);
     let mut dot = spec.clone();
     dot.refinement.argmax = WindowArgmax::Dot;
-    let mut c1 = spec.clone();
-    (c1.refinement.rank_scale, c1.refinement.edge_snap) = (Some(1.5), 2);
+    let mut c4 = spec.clone();
+    c4.refinement.rank_scale = Some(1.5);
+    let default = ["graf", "boat"].map(|p| (p, Matcher::<f32>::embedded(MatchOptions { mutual: true, ..Default::default() }).unwrap(), 100));
     let runs = [("graf", Matcher::<f32>::embedded(opts(None, 0)).unwrap(), 99), ("graf", Matcher::from_bytes(&dot, bytes, opts(None, 0)).unwrap(), 90)];
-    let c4_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(Some(4), 0)).unwrap(), 100));
-    let retry_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c1, bytes, opts(None, 2)).unwrap(), 100));
-    for (pair, mut m, floor) in runs.into_iter().chain(c4_runs).chain(retry_runs) {
+    let c4_runs = ["graf", "boat"].map(|p| (p, Matcher::from_bytes(&c4, bytes, opts(Some(4), 0)).unwrap(), 100));
+    for (pair, mut m, floor) in default.into_iter().chain(runs).chain(c4_runs) {
         let src = load_image(common::data_dir().join(format!("homography/{pair}/1.png"))).unwrap();
         let res = m.match_grid(&src, &src, 8).unwrap();
         let kept: Vec<&Match> = res.matches.iter().filter(|x| x.mutual == Some(true)).collect();
@@ -251,14 +248,16 @@ fn the_back_ranking_weight_moves_only_the_mutual_check() {
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
     let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
     let (spec, bytes) = default_model().unwrap();
-    let mut back = spec.clone();
-    back.refinement.back_rank_scale = Some(1.5);
-    let run = |spec: &sam_spec::Spec, mutual| Matcher::<f32>::from_bytes(spec, bytes, MatchOptions { mutual, prewarp: false, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
-    assert_eq!(run(&spec, false), run(&back, false));
+    assert_eq!(spec.refinement.back_rank_scale, Some(1.5));
+    // The back passes ranked as the forward pass.
+    let mut same = spec.clone();
+    same.refinement.back_rank_scale = None;
+    let run = |spec: &sam_spec::Spec, mutual| Matcher::<f32>::from_bytes(spec, bytes, MatchOptions { mutual, prewarp: false, retry_contexts: 0, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
+    assert_eq!(run(&same, false), run(&spec, false));
     let kept = |r: &sam_runtime::pipeline::Matches| r.matches.iter().map(|m| m.mutual == Some(true)).collect::<Vec<_>>();
-    let (a, b) = (kept(&run(&spec, true)), kept(&run(&back, true)));
+    let (a, b) = (kept(&run(&same, true)), kept(&run(&spec, true)));
     let moved = a.iter().zip(&b).filter(|(x, y)| x != y).count();
-    eprintln!("kept {} by the default's back ranking, {} with weight 1.5; {moved} queries differ", a.iter().filter(|&&x| x).count(), b.iter().filter(|&&x| x).count());
+    eprintln!("kept {} with the forward pass's back ranking, {} with weight 1.5; {moved} queries differ", a.iter().filter(|&&x| x).count(), b.iter().filter(|&&x| x).count());
     assert!(moved > 0);
 }
 
@@ -271,7 +270,8 @@ fn the_second_check_moves_only_rejected_matches() {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
     let img = |f: &str| load_image(common::data_dir().join(f)).unwrap();
     let (s, t) = (img("homography/graf/1.png"), img("homography/graf/2.png"));
-    let with = |retry_contexts| Matcher::<f32>::embedded(MatchOptions { mutual: true, retry_contexts, ..Default::default() }).unwrap().match_grid(&s, &t, 16).unwrap();
+    // Stride 8: of stride 16's 320 queries the second check rescues none.
+    let with = |retry_contexts| Matcher::<f32>::embedded(MatchOptions { mutual: true, retry_contexts, ..Default::default() }).unwrap().match_grid(&s, &t, 8).unwrap();
     let (one, two) = (with(0), with(2));
     let kept = |r: &sam_runtime::pipeline::Matches| r.matches.iter().filter(|m| m.mutual == Some(true)).count();
     for (a, b) in one.matches.iter().zip(&two.matches) {

@@ -182,8 +182,8 @@ struct EvalArgs {
     /// 0: no second check).
     #[arg(long)]
     retry: Option<usize>,
-    /// With --retry: the second check's tolerance in source pixels (default: the first
-    /// check's, 5).
+    /// The second check's tolerance in source pixels (default: the library's
+    /// `MatchOptions::retry_px`, 1).
     #[arg(long)]
     retry_px: Option<f32>,
 }
@@ -234,8 +234,8 @@ struct MatchArgs {
     /// 0: no second check).
     #[arg(long)]
     retry: Option<usize>,
-    /// With --retry: the second check's tolerance in source pixels (default: the first
-    /// check's, 5).
+    /// The second check's tolerance in source pixels (default: the library's
+    /// `MatchOptions::retry_px`, 1).
     #[arg(long)]
     retry_px: Option<f32>,
     /// Weights (safetensors); default: the model compiled into the binary.
@@ -633,7 +633,7 @@ fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Opti
         return Err(format!("--retry-px must be a positive number of pixels, got {px}"));
     }
     let d = MatchOptions::default();
-    let retry_contexts = retry.unwrap_or(d.retry_contexts);
+    let (retry_contexts, retry_px) = (retry.unwrap_or(d.retry_contexts), retry_px.or(d.retry_px));
     let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, contexts, retry_contexts, retry_px, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..d };
     let (spec, w) = model(weights, spec)?;
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())

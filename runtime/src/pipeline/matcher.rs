@@ -86,7 +86,7 @@ pub struct MatchOptions {
     /// 35's 12-pair AUC@10 0.275 against the default's 0.287).
     pub contexts: Option<usize>,
     /// With the mutual check: in every pass, the queries it rejects are checked again with
-    /// each map the mean over this many batch contexts (0, the default: never). First a
+    /// each map the mean over this many batch contexts (default 2; 0: never). First a
     /// rejected query's kept match is matched back alone: where that lands within
     /// `mutual_px`, the match stays as it was, now mutual. Only a query that still fails is
     /// matched again, forward and back, and takes its new candidates if that makes it
@@ -107,8 +107,14 @@ pub struct MatchOptions {
     /// twice): `sam match --mnn` on graf 1 -> 2 in 13.15 and 13.63 s
     /// against one check's 11.19 and 7.04 s, on the MegaDepth pair (the prewarp weak,
     /// eleven passes) in 23.04 s against 20.06 s (53.24 s with every pass checked twice).
+    /// The default since session 40 (candidate B1: two contexts at 1 px, sam-tiny's
+    /// `refinement.edge_snap = 2` and `back_rank_scale = 1.5`, the forward ranking left
+    /// alone): graf and boat with themselves keep every match, and over twelve shuffle
+    /// seeds the homography set's 12-pair AUC@10 is 0.2784 against the old default's 0.2819
+    /// (within two standard errors), its MA@5 0.2961 against 0.2888
+    /// (`docs/measurements/amd-zen5-2026-12-25-s40-rules.md`).
     pub retry_contexts: usize,
-    /// The second check's tolerance, source pixels (None: `mutual_px`). On a pair matched
+    /// The second check's tolerance, source pixels (None: `mutual_px`; default 1). On a pair matched
     /// with itself its rescues land on their queries; on real pairs most of those within
     /// 5 px are wrong (session 38, `sam match --mnn --retry 2` with c1's spec lines:
     /// homogr-adam rescues 27, 5 of them within 5 px of the truth, homogr-city 91 and 30),
@@ -147,8 +153,8 @@ impl Default for MatchOptions {
             shuffle_seed: 0,
             fill_below: 48,
             contexts: None,
-            retry_contexts: 0,
-            retry_px: None,
+            retry_contexts: 2,
+            retry_px: Some(1.0),
             neighbour_support: true,
             #[cfg(feature = "geometry")]
             prewarp: true,
