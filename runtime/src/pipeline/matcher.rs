@@ -301,7 +301,7 @@ impl<E: Elem> Matcher<E> {
     fn fitted(&mut self, queries: &[[f32; 2]], p: Pending, merge: Option<(Merge, Rc<Fitted>)>) -> Result<Fitted, MatchError> {
         let own = self.finish(&p, false)?;
         let checked = match &merge {
-            Some((mg, parent)) => mg.apply(queries, (parent.m.clone(), parent.kept.clone()), own),
+            Some((mg, parent)) => mg.apply(queries, parent.checked(), own),
             None => own,
         };
         let mut f = Fitted::new(checked);
@@ -318,7 +318,7 @@ impl<E: Elem> Matcher<E> {
     /// one of those was rejected: a kept match is the same under both checks.
     #[cfg(feature = "geometry")]
     fn second_check(&mut self, queries: &[[f32; 2]], f: &Fitted) -> Result<Checked, MatchError> {
-        let Some(r) = &f.redo else { return Ok((f.m.clone(), f.kept.clone())) };
+        let Some(r) = &f.redo else { return Ok(f.checked()) };
         let p = &r.pending;
         self.slots = p.slots;
         if let Some((side, img)) = &p.warped {
@@ -331,7 +331,7 @@ impl<E: Elem> Matcher<E> {
         let base = if (0..queries.len()).any(|i| !covered[i] && !parent.kept[i]) {
             self.second_check(queries, parent)?
         } else {
-            (parent.m.clone(), parent.kept.clone())
+            parent.checked()
         };
         Ok(mg.apply(queries, base, own))
     }
@@ -370,6 +370,7 @@ impl<E: Elem> Matcher<E> {
         if !in_target {
             let warped = warp(target, h, source.width(), source.height());
             let p = self.check_once(source, &warped, queries, Pass::WarpedTarget)?;
+            let p = self.keep_warped(p, 1, warped);
             return self.fitted(queries, p, Some((Merge::Target(*h), first.clone())));
         }
         let (tw, th) = (target.width(), target.height());
@@ -384,9 +385,21 @@ impl<E: Elem> Matcher<E> {
         }
         let warped = warp(source, h_inv, tw, th);
         let p = self.check_once(&warped, target, &moved, Pass::WarpedSource)?;
+        let p = self.keep_warped(p, 0, warped);
         let size = self.spec().input_size(tw as usize, th as usize).map_err(|e| ImageError::Size { path: "target".into(), source: e })?;
         let step = [tw as f32 / size.width as f32, th as f32 / size.height as f32];
         self.fitted(queries, p, Some((Merge::Source { which, step, size: [size.width, size.height] }, first.clone())))
+    }
+
+    /// With [`MatchOptions::retry_contexts`], a warped pass keeps its warped image (on
+    /// `side`) for its second check after the prewarp's choice, when later passes will have
+    /// taken the third slot.
+    #[cfg(feature = "geometry")]
+    fn keep_warped(&self, mut p: Pending, side: usize, img: DynamicImage) -> Pending {
+        if self.opts.retry_contexts > 0 {
+            p.warped = Some((side, img));
+        }
+        p
     }
 
     /// One pass: each query's correspondent in the target, and whether the first mutual
@@ -431,13 +444,6 @@ impl<E: Elem> Matcher<E> {
                 self.encode(side, img, p)?;
             }
         }
-        // Kept for a second check after the prewarp's choice, when later passes will have
-        // taken the third slot.
-        let warped = match pass {
-            Pass::WarpedTarget if self.opts.retry_contexts > 0 => Some((1, target.clone())),
-            Pass::WarpedSource if self.opts.retry_contexts > 0 => Some((0, source.clone())),
-            _ => None,
-        };
         let net: Vec<[usize; 2]> = queries.iter().map(|&q| to_network(q, &ps)).collect();
         let (per, fwd) = self.run(&net, false)?;
         let mut pick: Vec<(usize, Option<bool>)> = vec![(0, None); queries.len()];
@@ -454,7 +460,7 @@ impl<E: Elem> Matcher<E> {
             }
         }
         let sizes = [[sw, sh], [target.width(), target.height()]];
-        Ok(Pending { queries: queries.to_vec(), net, back_q, ps, pt, per, fwd, pick, sizes, slots: self.slots, warped })
+        Ok(Pending { queries: queries.to_vec(), net, back_q, ps, pt, per, fwd, pick, sizes, slots: self.slots, warped: None })
     }
 
     /// The rest of a pass from its first check: with `retry` (and
@@ -854,6 +860,11 @@ struct Fitted {
 
 #[cfg(feature = "geometry")]
 impl Fitted {
+    /// Its matches and which the first check kept, copied.
+    fn checked(&self) -> Checked {
+        (self.m.clone(), self.kept.clone())
+    }
+
     /// The pass's homography and counts from the matches its first check kept: with
     /// [`MatchOptions::retry_contexts`], the second check's rescues neither sway the
     /// passes' competition nor the homography (session 37).
