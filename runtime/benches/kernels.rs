@@ -97,6 +97,11 @@ fn attention(c: &mut Criterion) {
             g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| gen(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
         }
         g.bench_function(BenchmarkId::new("generic", name), |b| b.iter(|| ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
+        // Both products in bf16 (`EngineOptions::bf16_products`), where the CPU has them.
+        if kern.bf16.native() && kern.gemm.nr == sam_runtime::kernels::bf16::NR {
+            let kb = sam_runtime::kernels::Kernels { bf16_attention: true, ..kern };
+            g.bench_function(BenchmarkId::new("engine bf16", name), |b| b.iter(|| ops::attention::<f32, f32, f32>(&kb, &th, &q, nq, d, heads, &kp, &vp, nk, &mut out, &sc)));
+        }
         if nq * nk <= 1152 * 1152 {
             // candle's naive attention materialises the scores; only the small shape here.
             let dh = d / heads;

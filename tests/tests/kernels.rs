@@ -133,9 +133,49 @@ fn bf16_gemm_edge_shapes_against_the_rounded_operands() {
     eprintln!("{here:?} (and the oracle): worst bf16 GEMM error against its rounded operands {worst:.2e} (relative to 1+|c|, per sqrt(k))");
 }
 
+/// Attention with both products in bf16 (`Kernels::bf16_attention`, which
+/// `EngineOptions::bf16_products` sets on AVX512-BF16) against the f32 kernel, on key
+/// counts that leave partial key tiles (384), partial panels (32) and odd pair rows, and on
+/// query counts off the blocks: within bf16's rounding of its operands, relative to the
+/// largest |output|.
+#[test]
+fn bf16_attention_agrees_with_f32_on_edge_shapes() {
+    use common::tolerances::BF16_MAP_REL;
+    use sam_runtime::engine::ops::{self, AttnScratch};
+    use sam_runtime::engine::threads::{PerThread, Threads};
+    use sam_runtime::kernels::{bf16, Kernels};
+    let kern = Isa::detect().kernels().unwrap();
+    if !(kern.bf16.native() && kern.gemm.nr == bf16::NR) {
+        eprintln!("this CPU has no AVX512-BF16: the bf16 attention does not run here");
+        return;
+    }
+    let kb = Kernels { bf16_attention: true, ..kern };
+    let th = Threads::new(2).unwrap();
+    let (d, heads) = (128, 4);
+    let mut worst = 0f32;
+    for (i, &(nq, nk)) in [(1usize, 1usize), (7, 33), (65, 385), (300, 1000), (257, 768), (12, 31)].iter().enumerate() {
+        let s = 1.0 / ((d / heads) as f32).sqrt();
+        let q: Vec<f32> = random(nq * d, 200 + i as u64).into_iter().map(|x| x * s).collect();
+        let (k, v) = (random(nk * d, 300 + i as u64), random(nk * d, 400 + i as u64));
+        let (kl, vl) = ops::heads_len(&kern, nk, d, heads);
+        let (mut kp, mut vp) = (vec![0f32; kl], vec![0f32; vl]);
+        ops::pack_heads(&kern, &th, &k, &v, nk, d, heads, &mut kp, &mut vp);
+        let sc = PerThread::new(2, || AttnScratch::new(d / heads));
+        let (mut a, mut b) = (vec![0f32; nq * d], vec![0f32; nq * d]);
+        ops::attention::<f32, f32, f32>(&kern, &th, &q, nq, d, heads, &kp, &vp, nk, &mut a, &sc);
+        ops::attention::<f32, f32, f32>(&kb, &th, &q, nq, d, heads, &kp, &vp, nk, &mut b, &sc);
+        let big = a.iter().fold(0f32, |m, x| m.max(x.abs()));
+        let diff = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / big;
+        worst = worst.max(diff);
+        assert!(diff < BF16_MAP_REL, "{nq} queries x {nk} keys: bf16 attention {diff} of the largest |output| off f32's");
+    }
+    eprintln!("bf16 attention: worst difference from f32 {worst:.2e} of the largest |output|");
+}
+
 /// bf16 rounding, hand-derived: to nearest, ties to even; subnormals to signed zero;
 /// infinities kept, NaN quiet; overflow past the largest bf16 to infinity. The SIMD
-/// rounding equals it bit for bit on a sweep of every 65,537th f32 and those cases.
+/// rounding, and its pairs of two rows, equal it bit for bit on a sweep of every 65,537th
+/// f32 and those cases.
 #[test]
 fn bf16_rounding() {
     use sam_runtime::kernels::bf16::{round, Bf16Gemm};
@@ -154,6 +194,14 @@ fn bf16_rounding() {
     unsafe { (Bf16Gemm::detect().round)(xs.as_ptr(), got.as_mut_ptr(), xs.len()) };
     for (x, g) in xs.iter().zip(&got) {
         assert_eq!(*g, round(*x), "{x:e} = {:#x}", x.to_bits());
+    }
+    // Pairs of two rows (the attention's keys and values): (lo, hi) in each u32.
+    let hi: Vec<f32> = xs.iter().rev().copied().collect();
+    let mut pairs = vec![0u32; xs.len()];
+    // SAFETY: as above, xs, hi and pairs of one length.
+    unsafe { (Bf16Gemm::detect().pairs)(xs.as_ptr(), hi.as_ptr(), pairs.as_mut_ptr(), xs.len()) };
+    for ((x, y), p) in xs.iter().zip(&hi).zip(&pairs) {
+        assert_eq!(*p, round(*x) as u32 | (round(*y) as u32) << 16, "pair ({x:e}, {y:e})");
     }
 }
 

@@ -107,9 +107,10 @@ pub struct EngineOptions {
     /// 3×3 stride-1 convolutions.
     pub direct_conv: bool,
     /// The linear layers multiply in bf16 (both operands rounded to bfloat16, sums in
-    /// f32), convolutions and attention staying as they are: on a CPU with AVX512-BF16
-    /// about twice the f32 GEMM's rate; elsewhere its scalar oracle, far slower. Not
-    /// the f16 variant's precision: bf16 keeps 8 significant bits to half's 11.
+    /// f32), and on a CPU with AVX512-BF16 (and the AVX-512 tile) so do attention's two
+    /// products; softmax, norms and convolutions stay as they are. There, about twice
+    /// the f32 GEMM's rate; elsewhere the linear layers run its scalar oracle, far
+    /// slower. Not the f16 variant's precision: bf16 keeps 8 significant bits to half's 11.
     pub bf16_products: bool,
 }
 
@@ -304,6 +305,7 @@ impl<E: Elem> Engine<E> {
         let mut model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
         if opts.bf16_products {
             model.use_bf16();
+            kern.bf16_attention = kern.bf16.native() && kern.gemm.nr == crate::kernels::bf16::NR;
         }
         let sizes = sam_spec::StaticSizes::of(spec);
         let found = E::compiled().iter().find(|c| c.sizes == sizes);

@@ -174,13 +174,47 @@ pub struct AttnScratch {
     l: Buf<f32>,
     qb: Buf<f32>,
     ob: Buf<f32>,
+    /// With `Kernels::bf16_attention`: one key tile's keys and values as bf16 pairs, and two
+    /// widened half panel rows.
+    kb: Buf<u32>,
+    vb: Buf<u32>,
+    wide: Buf<f32>,
 }
 
 impl AttnScratch {
     pub fn new(dh: usize) -> Self {
         let rows = GQ * BQ;
-        AttnScratch { s: Buf::zeroed(BQ * BK), o: Buf::zeroed(rows * dh), m: Buf::zeroed(rows), l: Buf::zeroed(rows), qb: Buf::zeroed(rows * dh), ob: Buf::zeroed(dh) }
+        let nr = crate::kernels::bf16::NR;
+        AttnScratch {
+            s: Buf::zeroed(BQ * BK),
+            o: Buf::zeroed(rows * dh),
+            m: Buf::zeroed(rows),
+            l: Buf::zeroed(rows),
+            qb: Buf::zeroed(rows * dh),
+            ob: Buf::zeroed(dh),
+            kb: Buf::zeroed(BK.div_ceil(nr) * dh.div_ceil(2) * nr),
+            vb: Buf::zeroed(dh.div_ceil(nr) * BK.div_ceil(2) * nr),
+            wide: Buf::zeroed(2 * nr),
+        }
     }
+}
+
+/// Panel rows `r` and `r + 1` of `pan` (32 wide) as bf16 pairs into `dst` (row `r + 1`
+/// zero past the panel's depth); a half panel is widened through `wide` first.
+fn pair_rows<P: Elem>(kern: &Kernels, pan: &[P], r: usize, k: usize, dst: &mut [u32], wide: &mut [f32]) {
+    let nr = crate::kernels::bf16::NR;
+    let (lo, hi) = wide.split_at_mut(nr);
+    let row = |i: usize, out: &mut [f32]| {
+        if i >= k {
+            out.fill(0.0);
+        } else {
+            P::load(kern, &pan[i * nr..(i + 1) * nr], out);
+        }
+    };
+    row(r, lo);
+    row(r + 1, hi);
+    // SAFETY: lo, hi and dst hold nr values each; the function matches the CPU (`detect`).
+    unsafe { (kern.bf16.pairs)(lo.as_ptr(), hi.as_ptr(), dst.as_mut_ptr(), nr) };
 }
 
 /// A size either fixed at compile time (the generated, specialised kernels) or not.
@@ -263,7 +297,7 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
         let (g0, grows) = (g * GQ * BQ, (GQ * BQ).min(nq - g * GQ * BQ));
         // SAFETY: one task per slot at a time.
         let sc = unsafe { scratch.get(slot) };
-        let AttnScratch { s, o, m, l, qb, ob } = sc;
+        let AttnScratch { s, o, m, l, qb, ob, kb, vb, wide } = sc;
         let (qa, lda): (&[f32], usize) = match Q::as_f32(q) {
             Some(qf) => (&qf[g0 * d + h * dh..], d),
             None => {
@@ -279,11 +313,33 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
         o[..grows * dh].fill(0.0);
         let kpan = Panels::new(&kp[h * klen..(h + 1) * klen], dh, nk, nr);
         let vpan = Panels::new(&vp[h * vlen..(h + 1) * vlen], nk, dh, nr);
+        let bf = kern.bf16_attention;
         for k0 in (0..nk).step_by(BK) {
             let kn = BK.min(nk - k0);
+            if bf {
+                // The tile's keys and values as bf16 pairs, once for all of the group's blocks.
+                let (kt, vt) = (kpan.cols(k0, kn), vpan.rows(k0, kn));
+                let (kpairs, vpairs) = (dh.div_ceil(2), kn.div_ceil(2));
+                for p in 0..kn.div_ceil(nr) {
+                    let pan = &kt.data[p * kt.stride..p * kt.stride + dh * nr];
+                    for j in 0..kpairs {
+                        pair_rows(kern, pan, 2 * j, dh, &mut kb[(p * kpairs + j) * nr..(p * kpairs + j + 1) * nr], wide);
+                    }
+                }
+                for p in 0..dh.div_ceil(nr) {
+                    let pan = &vt.data[p * vt.stride..p * vt.stride + kn * nr];
+                    for i in 0..vpairs {
+                        pair_rows(kern, pan, 2 * i, kn, &mut vb[(p * vpairs + i) * nr..(p * vpairs + i + 1) * nr], wide);
+                    }
+                }
+            }
             for b0 in (0..grows).step_by(BQ) {
                 let rows = BQ.min(grows - b0);
-                qk.run(rows, &qa[b0 * lda..], lda, kpan.cols(k0, kn), s, BK, false);
+                if bf {
+                    kern.bf16.run_on(rows, &qa[b0 * lda..], lda, kb, dh, kn, s, BK, false);
+                } else {
+                    qk.run(rows, &qa[b0 * lda..], lda, kpan.cols(k0, kn), s, BK, false);
+                }
                 for r in 0..rows {
                     let (row, i) = (&mut s[r * BK..r * BK + kn], b0 + r);
                     let mx = (kern.row_max)(row);
@@ -299,7 +355,11 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
                     }
                     l[i] += (kern.exp_sub_sum)(row, m[i]);
                 }
-                kern.gemm.run(rows, s, BK, vpan.rows(k0, kn), &mut o[b0 * dh..], dh, true);
+                if bf {
+                    kern.bf16.run_on(rows, s, BK, vb, kn, dh, &mut o[b0 * dh..], dh, true);
+                } else {
+                    kern.gemm.run(rows, s, BK, vpan.rows(k0, kn), &mut o[b0 * dh..], dh, true);
+                }
             }
         }
         let half = dh / 2;

@@ -1,5 +1,5 @@
-//! bf16 products, f32 sums: the linear layers' GEMM with both operands rounded to bfloat16
-//! (`EngineOptions::bf16_products`). On AVX512-BF16 (`vdpbf16ps`: 32 products of bf16
+//! bf16 products, f32 sums: the linear layers' GEMM, and attention's two products, with
+//! both operands rounded to bfloat16 (`EngineOptions::bf16_products`). On AVX512-BF16 (`vdpbf16ps`: 32 products of bf16
 //! pairs summed into 16 f32 lanes per instruction) it runs at about twice the f32 tile's
 //! rate (`examples/bf16_gemm`, `docs/PERFORMANCE.md`); elsewhere the scalar oracle, which
 //! sums in the same order, runs instead (slowly: it exists to check the SIMD path).
@@ -71,6 +71,8 @@ impl Bf16Panels {
 pub type TileFn = unsafe fn(kp: usize, a: *const u32, lda: usize, p: *const u32, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool);
 /// Rounds `n` f32 values to bf16.
 pub type RoundFn = unsafe fn(src: *const f32, dst: *mut u16, n: usize);
+/// Rounds two rows of `n` f32 values to bf16 pairs: `dst[i]` = (`lo[i]`, `hi[i]`).
+pub type PairsFn = unsafe fn(lo: *const f32, hi: *const f32, dst: *mut u32, n: usize);
 
 /// The bf16 GEMM of one ISA.
 #[derive(Clone, Copy)]
@@ -79,6 +81,7 @@ pub struct Bf16Gemm {
     pub mr: usize,
     pub tile: TileFn,
     pub round: RoundFn,
+    pub pairs: PairsFn,
 }
 
 impl std::fmt::Debug for Bf16Gemm {
@@ -97,7 +100,7 @@ impl Bf16Gemm {
     pub fn detect() -> Bf16Gemm {
         #[cfg(target_arch = "x86_64")]
         if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16") {
-            return Bf16Gemm { name: "gemm_bf16_f32acc__avx512bf16", mr: MR, tile: avx512::tile, round: avx512::round_n };
+            return Bf16Gemm { name: "gemm_bf16_f32acc__avx512bf16", mr: MR, tile: avx512::tile, round: avx512::round_n, pairs: avx512::pairs };
         }
         Bf16Gemm::scalar()
     }
@@ -109,14 +112,19 @@ impl Bf16Gemm {
 
     /// The oracle.
     pub fn scalar() -> Bf16Gemm {
-        Bf16Gemm { name: "gemm_bf16_f32acc__scalar", mr: 4, tile: scalar_tile, round: scalar_round }
+        Bf16Gemm { name: "gemm_bf16_f32acc__scalar", mr: 4, tile: scalar_tile, round: scalar_round, pairs: scalar_pairs }
     }
 
     /// `c[m × n] (+)= a[m × k] · b` (f32 `a` rows `lda` apart, rounded here).
     /// Single-threaded, as `Gemm::run`.
     #[allow(clippy::too_many_arguments)]
     pub fn run(&self, m: usize, a: &[f32], lda: usize, b: &Bf16Panels, c: &mut [f32], ldc: usize, acc: bool) {
-        let (k, n) = (b.k, b.n);
+        self.run_on(m, a, lda, &b.data, b.k, b.n, c, ldc, acc)
+    }
+
+    /// [`run`](Self::run) on panels in `data`, laid out as [`Bf16Panels`]' for `k × n`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_on(&self, m: usize, a: &[f32], lda: usize, data: &[u32], k: usize, n: usize, c: &mut [f32], ldc: usize, acc: bool) {
         if m == 0 || n == 0 {
             return;
         }
@@ -128,7 +136,7 @@ impl Bf16Gemm {
             return;
         }
         let kp = k.div_ceil(2);
-        assert!(b.data.len() >= n.div_ceil(NR) * kp * NR, "bf16 panels too short");
+        assert!(data.len() >= n.div_ceil(NR) * kp * NR, "bf16 panels too short");
         // SAFETY: this thread's buffer; `run` never nests, so nothing else holds it.
         let buf = unsafe { &mut *ROUNDED.with(|r| r.get()) };
         for m0 in (0..m).step_by(MC) {
@@ -146,7 +154,7 @@ impl Bf16Gemm {
                     let cols = NR.min(n - p * NR);
                     // Pair row k0 / 2 of panel p, a pointer into all of the data (the tile
                     // reads kcp rows on from it).
-                    let panel = b.data.as_ptr().wrapping_add((p * kp + k0 / 2) * NR);
+                    let panel = data.as_ptr().wrapping_add((p * kp + k0 / 2) * NR);
                     let mut r = m0;
                     while r < m1 {
                         let rows = self.mr.min(m1 - r);
@@ -160,6 +168,13 @@ impl Bf16Gemm {
                 }
             }
         }
+    }
+}
+
+/// The oracle's pairs.
+unsafe fn scalar_pairs(lo: *const f32, hi: *const f32, dst: *mut u32, n: usize) {
+    for i in 0..n {
+        *dst.add(i) = round(*lo.add(i)) as u32 | (round(*hi.add(i)) as u32) << 16;
     }
 }
 
@@ -206,6 +221,23 @@ mod avx512 {
         }
         while i < n {
             *dst.add(i) = super::round(*src.add(i));
+            i += 1;
+        }
+    }
+
+    /// [`super::scalar_pairs`] sixteen at a time.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub unsafe fn pairs(lo: *const f32, hi: *const f32, dst: *mut u32, n: usize) {
+        let mut i = 0;
+        while i + 16 <= n {
+            let l: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(_mm512_loadu_ps(lo.add(i))));
+            let h: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(_mm512_loadu_ps(hi.add(i))));
+            let v = _mm512_or_si512(_mm512_cvtepu16_epi32(l), _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h)));
+            _mm512_storeu_si512(dst.add(i) as *mut _, v);
+            i += 16;
+        }
+        while i < n {
+            *dst.add(i) = super::round(*lo.add(i)) as u32 | (super::round(*hi.add(i)) as u32) << 16;
             i += 1;
         }
     }

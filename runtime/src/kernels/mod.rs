@@ -65,6 +65,7 @@ impl Isa {
                 gemm: Gemm { isa: self, mr: micro::scalar::MR, nr: micro::scalar::NR, kernel: micro::scalar::kernel, kernel_h: micro::scalar::kernel_h, kernel_g: micro::scalar::kernel_g, kernel_gh: micro::scalar::kernel_gh, h2f: elem::h2f__scalar },
                 linear_gemm: gemm::any_depth,
                 bf16: bf16::Bf16Gemm::scalar(),
+                bf16_attention: false,
                 conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__scalar,
                 exp_sub_sum: e::exp_sub_sum_f32__scalar,
@@ -83,6 +84,7 @@ impl Isa {
                 gemm: Gemm { isa: self, mr: micro::avx2::MR, nr: micro::avx2::NR, kernel: micro::avx2::kernel, kernel_h: micro::avx2::kernel_h, kernel_g: micro::avx2::kernel_g, kernel_gh: micro::avx2::kernel_gh, h2f: elem::h2f__avx2 },
                 linear_gemm: gemm::any_depth,
                 bf16: bf16::Bf16Gemm::scalar(),
+                bf16_attention: false,
                 conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__avx2,
                 exp_sub_sum: e::exp_sub_sum_f32__avx2,
@@ -101,6 +103,7 @@ impl Isa {
                 gemm: Gemm { isa: self, mr: micro::avx512::MR, nr: micro::avx512::NR, kernel: micro::avx512::kernel, kernel_h: micro::avx512::kernel_h, kernel_g: micro::avx512::kernel_g, kernel_gh: micro::avx512::kernel_gh, h2f: elem::h2f__avx512 },
                 linear_gemm: gemm::any_depth,
                 bf16: bf16::Bf16Gemm::detect(),
+                bf16_attention: false,
                 conv_gemm: gemm::any_depth,
                 f2h: elem::f2h__avx512,
                 exp_sub_sum: e::exp_sub_sum_f32__avx512,
@@ -130,6 +133,9 @@ pub struct Kernels {
     /// The linear layers' GEMM with bf16 products (`EngineOptions::bf16_products`): on
     /// AVX-512 CPUs with BF16 its own kernel, elsewhere the scalar oracle.
     pub bf16: bf16::Bf16Gemm,
+    /// Attention's two products (Q·Kᵀ, P·V) in bf16 too: set by an engine with
+    /// `EngineOptions::bf16_products` where `bf16` is the CPU's own and the tile 32 wide.
+    pub bf16_attention: bool,
     /// The same for a convolution's GEMM depth (a kernel row, a window or `cin`).
     pub conv_gemm: fn(usize, Gemm) -> Gemm,
     /// `x[i] = exp(x[i] - max)`, returns the sum.

@@ -44,8 +44,10 @@ pub const F16_WINDOW_REL: f32 = 2e-3;
 
 /// `EngineOptions::bf16_products` vs the f32 engine, as `F16_MAP_REL` and
 /// `F16_WINDOW_REL` (bf16 keeps 8 significant bits, half 11). Worst observed: map 6.4e-3
-/// (sam-tiny), window gap at a difference 2.5e-4 (the ablations). The SIMD bf16 GEMM equals
-/// its scalar oracle bit for bit (`tests/kernels.rs`), so it has no entry of its own.
+/// (sam-tiny, attention in bf16 too), window gap at a difference 2.5e-4 (the ablations);
+/// the bf16 attention against the f32 kernel alone, 5.8e-3 of its largest |output|
+/// (`tests/kernels.rs`). The SIMD bf16 GEMM equals its scalar oracle bit for bit, so it
+/// has no entry of its own.
 pub const BF16_MAP_REL: f32 = 2e-2;
 pub const BF16_WINDOW_REL: f32 = 2e-3;
 
