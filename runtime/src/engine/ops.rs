@@ -313,7 +313,8 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
         o[..grows * dh].fill(0.0);
         let kpan = Panels::new(&kp[h * klen..(h + 1) * klen], dh, nk, nr);
         let vpan = Panels::new(&vp[h * vlen..(h + 1) * vlen], nk, dh, nr);
-        let bf = kern.bf16_attention;
+        // (The pairs are read 32 wide: only a 32-wide tile's panels qualify.)
+        let bf = kern.bf16_attention && nr == crate::kernels::bf16::NR;
         for k0 in (0..nk).step_by(BK) {
             let kn = BK.min(nk - k0);
             if bf {
