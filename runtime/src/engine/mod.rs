@@ -305,7 +305,8 @@ impl<E: Elem> Engine<E> {
         let mut model = Model::load(spec, weights, kern.gemm.nr, !opts.direct_conv);
         if opts.bf16_products {
             model.use_bf16();
-            kern.bf16_attention = kern.bf16.native() && kern.gemm.nr == crate::kernels::bf16::NR;
+            // (attention_with takes it only on 32-wide panels.)
+            kern.bf16_attention = kern.bf16.native();
         }
         let sizes = sam_spec::StaticSizes::of(spec);
         let found = E::compiled().iter().find(|c| c.sizes == sizes);

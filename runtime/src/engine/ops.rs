@@ -200,21 +200,29 @@ impl AttnScratch {
 }
 
 /// Panel rows `r` and `r + 1` of `pan` (32 wide) as bf16 pairs into `dst` (row `r + 1`
-/// zero past the panel's depth); a half panel is widened through `wide` first.
+/// zero past the panel's depth); half rows are widened through `wide` first, f32 ones read
+/// in place.
 fn pair_rows<P: Elem>(kern: &Kernels, pan: &[P], r: usize, k: usize, dst: &mut [u32], wide: &mut [f32]) {
     let nr = crate::kernels::bf16::NR;
     let (lo, hi) = wide.split_at_mut(nr);
-    let row = |i: usize, out: &mut [f32]| {
+    let row = |i: usize, out: &'_ mut [f32]| -> *const f32 {
         if i >= k {
             out.fill(0.0);
-        } else {
-            P::load(kern, &pan[i * nr..(i + 1) * nr], out);
+            return out.as_ptr();
+        }
+        let src = &pan[i * nr..(i + 1) * nr];
+        match P::as_f32(src) {
+            Some(f) => f.as_ptr(),
+            None => {
+                P::load(kern, src, out);
+                out.as_ptr()
+            }
         }
     };
-    row(r, lo);
-    row(r + 1, hi);
-    // SAFETY: lo, hi and dst hold nr values each; the function matches the CPU (`detect`).
-    unsafe { (kern.bf16.pairs)(lo.as_ptr(), hi.as_ptr(), dst.as_mut_ptr(), nr) };
+    let (a, b) = (row(r, lo), row(r + 1, hi));
+    // SAFETY: a, b (rows of pan or of wide) and dst hold nr values each; the function matches
+    // the CPU (`detect`).
+    unsafe { (kern.bf16.pairs)(a, b, dst.as_mut_ptr(), nr) };
 }
 
 /// A size either fixed at compile time (the generated, specialised kernels) or not.

@@ -219,10 +219,7 @@ mod avx512 {
             _mm512_storeu_si512(dst.add(i) as *mut _, v);
             i += 32;
         }
-        while i < n {
-            *dst.add(i) = super::round(*src.add(i));
-            i += 1;
-        }
+        super::scalar_round(src.add(i), dst.add(i), n - i);
     }
 
     /// [`super::scalar_pairs`] sixteen at a time.
@@ -236,10 +233,7 @@ mod avx512 {
             _mm512_storeu_si512(dst.add(i) as *mut _, v);
             i += 16;
         }
-        while i < n {
-            *dst.add(i) = super::round(*lo.add(i)) as u32 | (super::round(*hi.add(i)) as u32) << 16;
-            i += 1;
-        }
+        super::scalar_pairs(lo.add(i), hi.add(i), dst.add(i), n - i);
     }
 
     #[target_feature(enable = "avx512f,avx512bf16")]
