@@ -197,6 +197,14 @@ fn conv(c: &mut Criterion) {
         let mut y = Buf::<f32>::zeroed((h / stride) * (w / stride) * cout);
         g.throughput(Throughput::Elements((2 * (h / stride) * (w / stride) * cout * cin * k * k) as u64));
         g.bench_function(BenchmarkId::new("engine", name), |b| b.iter(|| ops::conv(&kern, &th, &cv, &x, h, w, &mut y, None, true, &sc)));
+        // Half storage (the f16 variant): every window gathered, then widened.
+        {
+            use sam_runtime::kernels::f16;
+            let ch = sam_runtime::engine::pack::Conv::<f16>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, true, kern.gemm.nr, true);
+            let xh: Buf<f16> = x.iter().map(|&v| f16::from_f32(v)).collect();
+            let mut yh = Buf::<f16>::zeroed(y.len());
+            g.bench_function(BenchmarkId::new("engine f16", name), |b| b.iter(|| ops::conv(&kern, &th, &ch, &xh, h, w, &mut yh, None, true, &sc)));
+        }
         let xt = Tensor::from_slice(&x, (1, cin, h, w), &Device::Cpu).unwrap();
         let wt = Tensor::from_slice(&wt, (cout, cin, k, k), &Device::Cpu).unwrap();
         g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| xt.conv2d(&wt, k / 2, stride, 1, 1).unwrap().relu().unwrap()));

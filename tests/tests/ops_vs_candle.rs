@@ -10,7 +10,7 @@ use candle_core::{Device, Tensor, D};
 use proptest::prelude::*;
 use sam_runtime::engine::ops::{self, AttnScratch};
 use sam_runtime::engine::threads::{PerThread, Threads};
-use sam_runtime::kernels::{pack_b_transposed, packed_len, Buf, Isa, Panels};
+use sam_runtime::kernels::{f16, pack_b_transposed, packed_len, Buf, Isa, Panels};
 use sam_runtime::weights::{SplitMix, Weights};
 
 fn rand(n: usize, rng: &mut SplitMix, s: f32) -> Vec<f32> {
@@ -106,7 +106,7 @@ proptest! {
 }
 
 /// One convolution (BatchNorm folded, residual, optional ReLU) of every ISA, direct and
-/// Winograd, against candle's conv2d.
+/// Winograd, f32 and half storage, against candle's conv2d.
 #[allow(clippy::too_many_arguments)]
 fn check_conv(cin: usize, cout: usize, k: usize, stride: usize, h: usize, w: usize, relu: bool, seed: u64) -> Result<(), TestCaseError> {
     let mut rng = SplitMix::new(seed);
@@ -145,6 +145,15 @@ fn check_conv(cin: usize, cout: usize, k: usize, stride: usize, h: usize, w: usi
             ops::conv(&kern, &th, &conv, &xn, h, w, &mut out, Some(&rn), relu, &sc);
             let e = max_diff(&out, &want) / want.iter().fold(1f32, |a, v| a.max(v.abs()));
             prop_assert!(e < common::tolerances::CONV_REL, "{:?} winograd {} {}x{}x{} k{} s{}: {}", isa, wino, cin, h, w, k, stride, e);
+            // Half storage (the f16 variant): every window gathered from half values.
+            let ch = sam_runtime::engine::pack::Conv::<f16>::load(&weights, "p", "conv", "bn", cin, cout, k, stride, relu, kern.gemm.nr, wino);
+            let half = |v: &[f32]| -> Vec<f16> { v.iter().map(|&x| f16::from_f32(x)).collect() };
+            let mut oh = vec![f16::from_f32(0.0); want.len()];
+            ops::conv(&kern, &th, &ch, &half(&xn), h, w, &mut oh, Some(&half(&rn)), relu, &sc);
+            let oh: Vec<f32> = oh.iter().map(|v| v.to_f32()).collect();
+            let e = max_diff(&oh, &want) / want.iter().fold(1f32, |a, v| a.max(v.abs()));
+            let tol = if ch.wino.is_some() { common::tolerances::F16_WINOGRAD_REL } else { common::tolerances::F16_CONV_REL };
+            prop_assert!(e < tol, "{:?} f16 winograd {} {}x{}x{} k{} s{}: {}", isa, ch.wino.is_some(), cin, h, w, k, stride, e);
         }
     }
     Ok(())

@@ -443,18 +443,21 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
             let g: &mut [X] = if X::IS_F32 { view_as(patches, nb * k) } else { view_as(gathered, nb * k) };
             for (i, ox) in (x0 + a..x0 + b).enumerate() {
                 let row = &mut g[i * k..(i + 1) * k];
+                // The window's columns inside the image, kx0..kx1: one contiguous run of
+                // each kernel row (NHWC), zeros around it.
+                let ix0 = (ox * st) as isize - pad as isize;
+                let (kx0, kx1) = ((-ix0).max(0) as usize, ((w as isize - ix0).max(0) as usize).min(ks));
                 for ky in 0..ks {
                     let iy = (oy * st + ky) as isize - pad as isize;
-                    for kx in 0..ks {
-                        let ix = (ox * st + kx) as isize - pad as isize;
-                        let dst = &mut row[(ky * ks + kx) * cin..(ky * ks + kx + 1) * cin];
-                        if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
-                            dst.fill(X::default());
-                        } else {
-                            let s = (iy as usize * w + ix as usize) * cin;
-                            dst.copy_from_slice(&x[s..s + cin]);
-                        }
+                    let dst = &mut row[ky * kg..(ky + 1) * kg];
+                    if iy < 0 || iy as usize >= h || kx0 >= kx1 {
+                        dst.fill(X::default());
+                        continue;
                     }
+                    dst[..kx0 * cin].fill(X::default());
+                    dst[kx1 * cin..].fill(X::default());
+                    let s = (iy as usize * w + (ix0 + kx0 as isize) as usize) * cin;
+                    dst[kx0 * cin..kx1 * cin].copy_from_slice(&x[s..s + (kx1 - kx0) * cin]);
                 }
             }
             if !X::IS_F32 {

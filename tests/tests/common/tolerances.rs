@@ -21,6 +21,13 @@ pub const GEMM_REL_PER_SQRT_K: f64 = 4e-5;
 /// 1/24 weights amplify rounding; F(2×2) measured 1.5e-6), 1.7e-6 for the direct path.
 pub const CONV_REL: f32 = 1e-4;
 
+/// The same with half storage (input, weights, residual and output rounded to half,
+/// products and sums f32), against candle's f32 convolution. Worst observed (the cases
+/// raised to 200): 7.7e-4 direct (1412 runs); 1.05e-2 Winograd (285 runs), whose
+/// transformed weights `U` are rounded to half and amplified by F(4×4)'s points.
+pub const F16_CONV_REL: f32 = 2e-3;
+pub const F16_WINOGRAD_REL: f32 = 3e-2;
+
 /// The softmax exponential (`exp_sub_sum`) vs libm, relative, on a 200,001-point sweep of
 /// [-87, 88]: `EXP_REL + EXP_REL_PER_X · |x|` (the polynomial's 1.9e-7, plus the rounding of
 /// `x log2 e`, 2^-24 · ln 2 · |x| log2 e = 6e-8 · |x|). Worst observed: 0.85 of the bound.
