@@ -311,41 +311,37 @@ impl<W: Elem> Model<W> {
     }
 }
 
+/// Every linear layer of a model (convolutions excluded), borrowed by `$r` (`&` or
+/// `&mut`, iterated with `$iter`): one traversal for the shared and the mutable walk.
+macro_rules! linears {
+    ($m:expr, $iter:ident, $($r:tt)+) => {{
+        let m = $m;
+        let mut v: Vec<$($r)+ Linear<W>> = m.positional.$iter().collect();
+        for a in m.input_ca.$iter().chain(m.self_layers.$iter()).chain(m.output_ca.$iter()) {
+            v.extend([$($r)+ a.q, $($r)+ a.k]);
+            let mut sl = vec![$($r)+ a.v, $($r)+ a.o];
+            if let Some(mlp) = $($r)+ a.mlp {
+                sl.extend([$($r)+ mlp.up, $($r)+ mlp.down]);
+            }
+            v.extend(sl.into_iter().flat_map(|s| s.halves.$iter().map(|h| $($r)+ h.lin)));
+        }
+        if let Some((_, lat)) = $($r)+ m.refinement {
+            v.extend(lat.$iter());
+        }
+        v
+    }};
+}
+
 impl<W: Elem> Model<W> {
     /// Every packed linear layer (convolutions excluded).
     fn linears(&self) -> Vec<&Linear<W>> {
-        let mut v: Vec<&Linear<W>> = self.positional.iter().collect();
-        let attns = self.input_ca.iter().chain(&self.self_layers).chain(self.output_ca.iter());
-        for a in attns {
-            v.extend([&a.q, &a.k]);
-            let mut sl = vec![&a.v, &a.o];
-            if let Some(m) = &a.mlp {
-                sl.extend([&m.up, &m.down]);
-            }
-            v.extend(sl.into_iter().flat_map(|s| s.halves.iter().map(|h| &h.lin)));
-        }
-        if let Some((_, lat)) = &self.refinement {
-            v.extend(lat);
-        }
-        v
+        linears!(self, iter, &)
     }
 
-    /// [`Linear::use_bf16`] on every linear layer (convolutions excluded).
+    /// [`Linear::use_bf16`] on every linear layer (convolutions excluded: see
+    /// `docs/measurements/amd-zen5-2026-12-25-s41-bf16-conv.txt`).
     pub fn use_bf16(&mut self) {
-        let attns = self.input_ca.iter_mut().chain(&mut self.self_layers).chain(self.output_ca.iter_mut());
-        let mut v: Vec<&mut Linear<W>> = self.positional.iter_mut().collect();
-        for a in attns {
-            v.extend([&mut a.q, &mut a.k]);
-            let mut sl = vec![&mut a.v, &mut a.o];
-            if let Some(m) = &mut a.mlp {
-                sl.extend([&mut m.up, &mut m.down]);
-            }
-            v.extend(sl.into_iter().flat_map(|s| s.halves.iter_mut().map(|h| &mut h.lin)));
-        }
-        if let Some((_, lat)) = &mut self.refinement {
-            v.extend(lat);
-        }
-        v.into_iter().for_each(Linear::use_bf16);
+        linears!(self, iter_mut, &mut).into_iter().for_each(Linear::use_bf16);
     }
 
     /// The largest `k + n` of any linear layer: the staging it needs per row.
@@ -374,5 +370,27 @@ impl<W: Elem> Model<W> {
         let norms: usize = attns.map(|a| norm(&a.norm1) + a.mlp.as_ref().map_or(0, |m| norm(&m.norm2))).sum();
         let lins: usize = self.linears().into_iter().map(lin).sum();
         cnn(&self.backbone) + self.refinement.as_ref().map_or(0, |(c, _)| cnn(c)) + lins + norms + 4 * self.latents.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Model;
+
+    /// `use_bf16` reaches every linear layer the spec has, counted from the spec: the
+    /// positional MLP's layers, per attention q, k and two halves each of v and o (and of
+    /// the MLP's up and down where it has one), and the FPN's laterals.
+    #[test]
+    fn use_bf16_repacks_every_linear_layer() {
+        let spec = sam_spec::Spec::shipped("sam-tiny").unwrap();
+        let mut m = Model::<f32>::load(&spec, &crate::weights::init(&spec, 1), 16, true);
+        m.use_bf16();
+        let lat = &spec.latent;
+        let (with_mlp, without) = (lat.input_cross_attention as usize + lat.self_layers, lat.output_cross_attention as usize);
+        let stages = if spec.refinement.enabled { spec.refinement_cnn().stages.len() } else { 0 };
+        let want = spec.positional.hidden.len() + 1 + with_mlp * 10 + without * 6 + stages;
+        let lins = m.linears();
+        assert_eq!(lins.len(), want);
+        assert!(lins.iter().all(|l| l.bf16.is_some() && l.packed.is_empty()));
     }
 }
