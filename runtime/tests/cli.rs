@@ -135,6 +135,15 @@ fn cli_match_runs_each_built_variant_and_refuses_others() {
         let list: serde_json::Value = serde_json::from_str(&stdout).unwrap();
         outs.push((v, list.as_array().unwrap().len()));
     }
+    // With bf16 products too (the CPU's bf16 GEMM or its oracle), and the summary says so.
+    let out = std::env::temp_dir().join(format!("sam-cli-bf16-{}.json", std::process::id()));
+    for v in sam_runtime::variants() {
+        let (ok, stdout, stderr) = sam(&["match", s, t, "--grid", "32", "--variant", v, "--bf16-products", "--out", out.to_str().unwrap()]);
+        assert!(ok && stdout.contains("bf16 products gemm_bf16_f32acc__"), "{v}: {stdout} {stderr}");
+        let list: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        outs.push((v, list.as_array().unwrap().len()));
+    }
+    std::fs::remove_file(&out).ok();
     // Every variant matches every query.
     assert!(outs.windows(2).all(|w| w[0].1 == w[1].1), "{outs:?}");
     let (ok, _, stderr) = sam(&["match", s, t, "--variant", "f8"]);

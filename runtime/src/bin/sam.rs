@@ -147,6 +147,10 @@ struct EvalArgs {
     spec: Option<String>,
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// The linear layers (and, on CPUs with AVX512-BF16, attention's two products)
+    /// multiply in bf16 (`EngineOptions::bf16_products`; its scalar oracle elsewhere, slow).
+    #[arg(long)]
+    bf16_products: bool,
     /// Seed of the homography and pose RANSAC: with a few pairs their AUCs swing with it,
     /// so compare matchers over several.
     #[arg(long, default_value_t = 0)]
@@ -251,6 +255,10 @@ struct MatchArgs {
     /// f32, or f16 (half storage of weights and activations).
     #[arg(long, default_value = "f32")]
     variant: String,
+    /// The linear layers (and, on CPUs with AVX512-BF16, attention's two products)
+    /// multiply in bf16 (`EngineOptions::bf16_products`; its scalar oracle elsewhere, slow).
+    #[arg(long)]
+    bf16_products: bool,
 }
 
 #[derive(clap::Args)]
@@ -523,7 +531,7 @@ fn read_queries(path: &PathBuf) -> Result<Vec<[f32; 2]>, String> {
 
 /// Matches with a matcher of the storage type `E`; also says which model and kernels ran.
 fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicImage, tgt: &image::DynamicImage) -> Result<(sam_runtime::pipeline::Matches, f64, String), String> {
-    let mut m = matcher::<E>(&a.weights, &a.spec, a.threads, a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
+    let mut m = matcher::<E>(&a.weights, &a.spec, engine(a.threads, a.bf16_products), a.mnn, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
     let queries = a.queries.as_ref().map(read_queries).transpose()?;
     let start = std::time::Instant::now();
     let res = match &queries {
@@ -532,7 +540,8 @@ fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicI
     }
     .map_err(|e| e.to_string())?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
-    Ok((res, ms, format!("{} ({}, {} threads)", m.spec().name, m.engine().attention_kernel(), m.engine().threads())))
+    let bf16 = m.engine().bf16_products().map(|g| format!(", bf16 products {g}")).unwrap_or_default();
+    Ok((res, ms, format!("{} ({}{bf16}, {} threads)", m.spec().name, m.engine().attention_kernel(), m.engine().threads())))
 }
 
 fn match_cmd(a: MatchArgs) -> Result<(), String> {
@@ -627,16 +636,21 @@ fn match_cmd(a: MatchArgs) -> Result<(), String> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, threads: usize, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64, contexts: Option<usize>, retry: Option<usize>, retry_px: Option<f32>) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
+fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Option<String>, engine: sam_runtime::engine::EngineOptions, mutual: bool, neighbour_support: bool, prewarp: bool, shuffle_seed: u64, contexts: Option<usize>, retry: Option<usize>, retry_px: Option<f32>) -> Result<sam_runtime::pipeline::Matcher<E>, String> {
     use sam_runtime::pipeline::{MatchOptions, Matcher};
     if let Some(px) = retry_px.filter(|px| !(px.is_finite() && *px > 0.0)) {
         return Err(format!("--retry-px must be a positive number of pixels, got {px}"));
     }
     let d = MatchOptions::default();
     let (retry_contexts, retry_px) = (retry.unwrap_or(d.retry_contexts), retry_px.or(d.retry_px));
-    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, contexts, retry_contexts, retry_px, engine: sam_runtime::engine::EngineOptions { threads, ..Default::default() }, ..d };
+    let opts = MatchOptions { mutual, neighbour_support, prewarp, shuffle_seed, contexts, retry_contexts, retry_px, engine, ..d };
     let (spec, w) = model(weights, spec)?;
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
+}
+
+/// The engine options the matching commands take.
+fn engine(threads: usize, bf16_products: bool) -> sam_runtime::engine::EngineOptions {
+    sam_runtime::engine::EngineOptions { threads, bf16_products, ..Default::default() }
 }
 
 /// The spec and weights a command runs: `--weights` (of `--spec`, default sam-tiny), or the
@@ -693,7 +707,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
         None => {
-            let mut m = matcher::<f32>(&a.weights, &a.spec, a.threads, true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
+            let mut m = matcher::<f32>(&a.weights, &a.spec, engine(a.threads, a.bf16_products), true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
             run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
         }
     }
@@ -780,7 +794,7 @@ fn bench_cmd(a: BenchArgs) -> Result<(), String> {
         let img = sam_runtime::pipeline::load_image(data.join(f)).map_err(|e| e.to_string())?;
         Ok(img.resize_exact(w, h, image::imageops::FilterType::Triangle))
     };
-    let opts = sam_runtime::engine::EngineOptions { threads: a.threads, bf16_products: a.bf16_products, ..Default::default() };
+    let opts = engine(a.threads, a.bf16_products);
     let (src, tgt) = (load("1.png")?, load("2.png")?);
     let r = match a.variant.as_str() {
         "f16" => sam_runtime::bench::run::<sam_runtime::kernels::f16>(&spec, &src, &tgt, &opts, a.reps, !a.no_reference)?,

@@ -123,6 +123,8 @@ pub struct Engine<E: Elem = f32> {
     compiled: Option<&'static str>,
     th: Threads,
     model: Model<E>,
+    /// `EngineOptions::bf16_products`.
+    bf16: bool,
 }
 
 impl<E: Elem> std::fmt::Debug for Engine<E> {
@@ -313,7 +315,7 @@ impl<E: Elem> Engine<E> {
         let sk = found.map_or_else(SpecKernels::generic, |c| (c.kernels)(isa));
         kern.linear_gemm = sk.linear_gemm;
         kern.conv_gemm = sk.conv_gemm;
-        Ok(Engine { spec: spec.clone(), kern, sk, compiled: found.map(|c| c.name), th, model })
+        Ok(Engine { spec: spec.clone(), kern, sk, compiled: found.map(|c| c.name), th, model, bf16: opts.bf16_products })
     }
 
     /// From safetensors bytes (a file read, or `include_bytes!`), checked against the schema.
@@ -338,6 +340,11 @@ impl<E: Elem> Engine<E> {
     /// The name of the attention kernel in use (`attn_online_f32_d32__avx512`).
     pub fn attention_kernel(&self) -> &'static str {
         self.sk.attention_name
+    }
+    /// With `EngineOptions::bf16_products`, the bf16 GEMM that runs the products (its
+    /// scalar oracle where the CPU lacks AVX512-BF16).
+    pub fn bf16_products(&self) -> Option<&'static str> {
+        self.bf16.then_some(self.kern.bf16.name)
     }
     /// The storage type of weights and activations: `f32` or `f16`.
     pub fn dtype(&self) -> &'static str {
