@@ -211,3 +211,24 @@ fn cli_rejects_a_tolerance_that_is_not_a_positive_number() {
         assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("--retry-px must be a positive number"), "{bad}: {stderr}");
     }
 }
+
+#[test]
+fn cli_eval_runs_each_built_variant_and_refuses_others() {
+    let root = data_dir().join("homography");
+    let root = root.to_str().unwrap();
+    let fast = ["--stride", "32", "--no-prewarp", "--retry", "0"];
+    let json = std::env::temp_dir().join(format!("sam-cli-eval-{}.json", std::process::id()));
+    for v in sam_runtime::variants() {
+        let mut args = vec!["eval", "homography", root, "--variant", v, "--json", json.to_str().unwrap()];
+        args.extend(fast);
+        let (ok, stdout, stderr) = sam(&args);
+        assert!(ok && stdout.contains("MA_text"), "{v}: {stdout} {stderr}");
+        let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        // graf and boat, each pair's grid matched.
+        let pp = r["per_pair"].as_array().unwrap();
+        assert!(pp.len() == 2 && pp.iter().all(|p| p["queries"].as_u64().unwrap() > 0 && p["ma"]["5"].as_f64().is_some()), "{v}: {r}");
+    }
+    std::fs::remove_file(&json).ok();
+    let (ok, _, stderr) = sam(&["eval", "homography", root, "--variant", "f8"]);
+    assert!(!ok && stderr.trim_end().lines().count() == 1 && stderr.contains("f8"), "{stderr}");
+}

@@ -147,6 +147,9 @@ struct EvalArgs {
     spec: Option<String>,
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// f32, or f16 (half storage of weights and activations; built with `--features f16`).
+    #[arg(long, default_value = "f32")]
+    variant: String,
     /// The linear layers (and, on CPUs with AVX512-BF16, attention's two products)
     /// multiply in bf16 (`EngineOptions::bf16_products`; its scalar oracle elsewhere, slow).
     #[arg(long)]
@@ -676,9 +679,11 @@ fn model(weights: &Option<PathBuf>, spec: &Option<String>) -> Result<(Spec, sam_
     }
 }
 
+use sam_runtime::eval::{self, EvalOptions, Predictor};
+/// One of the studies `sam eval` runs.
+type Study = fn(&std::path::Path, Predictor, &EvalOptions, &mut dyn FnMut(usize, usize)) -> Result<eval::Report, eval::EvalError>;
+
 fn eval_cmd(kind: EvalKind) -> Result<(), String> {
-    use sam_runtime::eval::{self, EvalOptions, Predictor};
-    type Study = fn(&std::path::Path, Predictor, &EvalOptions, &mut dyn FnMut(usize, usize)) -> Result<eval::Report, eval::EvalError>;
     let (what, a, run): (&str, EvalArgs, Study) = match kind {
         EvalKind::Homography(a) => ("homography", a, |r, p, o, f| eval::homography(r, p, o, f)),
         EvalKind::Stereo(a) => ("stereo", a, |r, p, o, f| eval::stereo(r, p, o, f)),
@@ -705,13 +710,22 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
         }
     };
     let report = match &a.predictions {
-        Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress),
+        Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress).map_err(|e| e.to_string())?,
         None => {
-            let mut m = matcher::<f32>(&a.weights, &a.spec, engine(a.threads, a.bf16_products), true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
-            run(&a.root, Predictor::Ours(&mut m), &opts, &mut progress)
+            if !sam_runtime::variants().contains(&a.variant.as_str()) {
+                return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
+            }
+            // Ours, of the storage type `E`.
+            fn ours<E: sam_runtime::kernels::Elem>(a: &EvalArgs, run: Study, opts: &EvalOptions, progress: &mut dyn FnMut(usize, usize)) -> Result<eval::Report, String> {
+                let mut m = matcher::<E>(&a.weights, &a.spec, engine(a.threads, a.bf16_products), true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
+                run(&a.root, Predictor::Ours(&mut m), opts, progress).map_err(|e| e.to_string())
+            }
+            match a.variant.as_str() {
+                "f16" => ours::<sam_runtime::kernels::f16>(&a, run, &opts, &mut progress)?,
+                _ => ours::<f32>(&a, run, &opts, &mut progress)?,
+            }
         }
-    }
-    .map_err(|e| e.to_string())?;
+    };
     print!("{}", report.table(&format!("{what} {}", a.root.display())));
     if let Some(j) = &a.json {
         let text = serde_json::to_string_pretty(&report.to_json()).unwrap_or_default();

@@ -20,7 +20,7 @@ use std::path::Path;
 
 use image::DynamicImage;
 
-use crate::pipeline::{load_image, MatchError, Matcher};
+use crate::pipeline::{load_image, MatchError, PointMatcher};
 use datasets::DatasetError;
 use geometry::{find_homography, Homography, RansacOptions};
 use metrics::{auc, ma, textured_mask, MA_ETAS};
@@ -59,7 +59,8 @@ impl Default for EvalOptions {
 
 /// Who predicts the correspondences.
 pub enum Predictor<'a> {
-    Ours(&'a mut Matcher),
+    /// A matcher of either variant (`Matcher<f32>`, `Matcher<f16>`).
+    Ours(&'a mut dyn PointMatcher),
     /// `<pair>.csv` files in a folder (see [`datasets::read_predictions`]).
     External(&'a Path),
 }

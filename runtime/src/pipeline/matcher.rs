@@ -193,6 +193,18 @@ enum Pass {
     WarpedSource,
 }
 
+/// Matching points, whatever the storage type: what the evaluator runs.
+pub trait PointMatcher {
+    /// [`Matcher::match_points`].
+    fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError>;
+}
+
+impl<E: Elem> PointMatcher for Matcher<E> {
+    fn match_points(&mut self, source: &DynamicImage, target: &DynamicImage, queries: &[[f32; 2]]) -> Result<Matches, MatchError> {
+        Matcher::match_points(self, source, target, queries)
+    }
+}
+
 impl<E: Elem> Matcher<E> {
     pub fn new(spec: &Spec, weights: &Weights, opts: MatchOptions) -> Result<Matcher<E>, MatchError> {
         let engine = Engine::new(spec, weights, &opts.engine)?;

@@ -3,5 +3,5 @@
 mod matcher;
 mod preprocess;
 
-pub use matcher::{default_model, invert, Match, MatchError, MatchOptions, Matcher, Matches};
+pub use matcher::{default_model, invert, Match, MatchError, MatchOptions, Matcher, Matches, PointMatcher};
 pub use preprocess::{load_image, prepare, prepare_refinement, ImageError, Prepared};
