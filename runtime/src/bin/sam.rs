@@ -549,9 +549,7 @@ fn run_match<E: sam_runtime::kernels::Elem>(a: &MatchArgs, src: &image::DynamicI
 
 fn match_cmd(a: MatchArgs) -> Result<(), String> {
     use sam_runtime::pipeline::load_image;
-    if !sam_runtime::variants().contains(&a.variant.as_str()) {
-        return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
-    }
+    built(&a.variant)?;
     // The format from the name, checked before the work like the path.
     let csv = match &a.out {
         Some(p) => {
@@ -651,6 +649,14 @@ fn matcher<E: sam_runtime::kernels::Elem>(weights: &Option<PathBuf>, spec: &Opti
     Matcher::new(&spec, &w, opts).map_err(|e| e.to_string())
 }
 
+/// Refuses a variant this build lacks, in one line.
+fn built(variant: &str) -> Result<(), String> {
+    match sam_runtime::variants().contains(&variant) {
+        true => Ok(()),
+        false => Err(format!("variant `{variant}` is not built (this build has: {}; f16 needs cargo feature f16)", sam_runtime::variants().join(", "))),
+    }
+}
+
 /// The engine options the matching commands take.
 fn engine(threads: usize, bf16_products: bool) -> sam_runtime::engine::EngineOptions {
     sam_runtime::engine::EngineOptions { threads, bf16_products, ..Default::default() }
@@ -712,9 +718,7 @@ fn eval_cmd(kind: EvalKind) -> Result<(), String> {
     let report = match &a.predictions {
         Some(dir) => run(&a.root, Predictor::External(dir), &opts, &mut progress).map_err(|e| e.to_string())?,
         None => {
-            if !sam_runtime::variants().contains(&a.variant.as_str()) {
-                return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
-            }
+            built(&a.variant)?;
             // Ours, of the storage type `E`.
             fn ours<E: sam_runtime::kernels::Elem>(a: &EvalArgs, run: Study, opts: &EvalOptions, progress: &mut dyn FnMut(usize, usize)) -> Result<eval::Report, String> {
                 let mut m = matcher::<E>(&a.weights, &a.spec, engine(a.threads, a.bf16_products), true, !a.no_support, !a.no_prewarp, a.shuffle_seed, a.contexts, a.retry, a.retry_px)?;
@@ -794,9 +798,7 @@ fn maps_cmd(a: MapsArgs) -> Result<(), String> {
 }
 
 fn bench_cmd(a: BenchArgs) -> Result<(), String> {
-    if !sam_runtime::variants().contains(&a.variant.as_str()) {
-        return Err(format!("variant `{}` is not built (this build has: {}; f16 needs cargo feature f16)", a.variant, sam_runtime::variants().join(", ")));
-    }
+    built(&a.variant)?;
     if let Some(j) = &a.json {
         writable(j, false)?;
     }
