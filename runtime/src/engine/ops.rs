@@ -225,6 +225,19 @@ fn pair_rows<P: Elem>(kern: &Kernels, pan: &[P], r: usize, k: usize, dst: &mut [
     unsafe { (kern.bf16.pairs)(a, b, dst.as_mut_ptr(), nr) };
 }
 
+/// Every panel of `pan` (32 wide) as bf16 pairs into `dst`, laid out as
+/// `bf16::Bf16Panels` of its `k × n` (panel p's pair row j at `(p · k.div_ceil(2) + j) · 32`).
+fn pair_panels<P: Elem>(kern: &Kernels, pan: Panels<'_, P>, dst: &mut [u32], wide: &mut [f32]) {
+    let nr = crate::kernels::bf16::NR;
+    let pairs = pan.k.div_ceil(2);
+    for p in 0..pan.n.div_ceil(nr) {
+        let rows = &pan.data[p * pan.stride..p * pan.stride + pan.k * nr];
+        for j in 0..pairs {
+            pair_rows(kern, rows, 2 * j, pan.k, &mut dst[(p * pairs + j) * nr..(p * pairs + j + 1) * nr], wide);
+        }
+    }
+}
+
 /// A size either fixed at compile time (the generated, specialised kernels) or not.
 pub trait Dim: Copy + Sync {
     fn get(self) -> usize;
@@ -327,20 +340,8 @@ pub fn attention_with<Q: Elem, P: Elem, O: Elem, H: Dim>(
             let kn = BK.min(nk - k0);
             if bf {
                 // The tile's keys and values as bf16 pairs, once for all of the group's blocks.
-                let (kt, vt) = (kpan.cols(k0, kn), vpan.rows(k0, kn));
-                let (kpairs, vpairs) = (dh.div_ceil(2), kn.div_ceil(2));
-                for p in 0..kn.div_ceil(nr) {
-                    let pan = &kt.data[p * kt.stride..p * kt.stride + dh * nr];
-                    for j in 0..kpairs {
-                        pair_rows(kern, pan, 2 * j, dh, &mut kb[(p * kpairs + j) * nr..(p * kpairs + j + 1) * nr], wide);
-                    }
-                }
-                for p in 0..dh.div_ceil(nr) {
-                    let pan = &vt.data[p * vt.stride..p * vt.stride + kn * nr];
-                    for i in 0..vpairs {
-                        pair_rows(kern, pan, 2 * i, kn, &mut vb[(p * vpairs + i) * nr..(p * vpairs + i + 1) * nr], wide);
-                    }
-                }
+                pair_panels(kern, kpan.cols(k0, kn), kb, wide);
+                pair_panels(kern, vpan.rows(k0, kn), vb, wide);
             }
             for b0 in (0..grows).step_by(BQ) {
                 let rows = BQ.min(grows - b0);
