@@ -165,6 +165,30 @@ fn refine(c: &mut Criterion) {
     g.finish();
 }
 
+/// The FPN's last bilinear upsample + add at sam-tiny's refinement of a 640x480 image
+/// (32 channels, 320x240 -> 640x480), the engine's ISA and the scalar oracle next to
+/// candle's `upsample_bilinear2d` and add (NCHW, as the reference graph runs it).
+fn upsample(c: &mut Criterion) {
+    use sam_runtime::spec::Upsample;
+    let th = Threads::new(0).unwrap();
+    let mut g = c.benchmark_group("upsample");
+    g.sample_size(20);
+    let (h, w, ch, s) = (480usize, 640usize, 32usize, 2usize);
+    let src = rand((h / s) * (w / s) * ch, 11);
+    let mut dst = Buf::from_slice(&rand(h * w * ch, 12));
+    let stage = PerThread::new(th.count(), || Buf::zeroed(ops::up_stage(ch)));
+    g.throughput(Throughput::Bytes((4 * (2 * h * w * ch + (h / s) * (w / s) * ch)) as u64));
+    let name = "sam-tiny bilinear 320x240 -> 640x480 x32";
+    for (label, isa) in [("engine", Isa::detect()), ("scalar", Isa::Scalar)] {
+        let kern = isa.kernels().unwrap();
+        g.bench_function(BenchmarkId::new(label, name), |b| b.iter(|| ops::add_upsampled(&kern, &th, &mut dst, h, w, ch, &src, s, Upsample::Bilinear, &stage)));
+    }
+    let xt = Tensor::from_slice(&src, (1, ch, h / s, w / s), &Device::Cpu).unwrap();
+    let dt = Tensor::from_slice(&dst, (1, ch, h, w), &Device::Cpu).unwrap();
+    g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| (xt.upsample_bilinear2d(h, w, false).unwrap() + &dt).unwrap()));
+    g.finish();
+}
+
 /// (layer, input H x W, cin, cout, kernel, stride)
 const CONV: [(&str, usize, usize, usize, usize, usize, usize); 4] = [
     ("sam refinement stem 7x7 3->64 at 480x640", 480, 640, 3, 64, 7, 1),
@@ -267,5 +291,5 @@ fn matcher(c: &mut Criterion) {
 #[cfg(not(all(feature = "spec-sam-tiny", feature = "geometry")))]
 fn matcher(_: &mut Criterion) {}
 
-criterion_group!(benches, peak, linear, attention, correlation, refine, conv, match_grid, matcher);
+criterion_group!(benches, peak, linear, attention, correlation, refine, upsample, conv, match_grid, matcher);
 criterion_main!(benches);

@@ -269,6 +269,41 @@ fn window_dots_edge_shapes_on_every_isa() {
     }
 }
 
+/// The FPN's bilinear upsample + add on edge shapes (channel counts around the 8- and
+/// 16-lane vectors, one pixel to a whole chunk, taps anywhere in the source pieces, weights
+/// 0 and 1 included): every ISA bit-exact against the scalar oracle, which
+/// `ops_vs_candle::upsample_add_matches_candle` checks against candle's op.
+#[test]
+fn bilinear_add_edge_shapes_on_every_isa() {
+    use sam_runtime::kernels::elementwise::Tap;
+    let oracle = Isa::Scalar.kernels().unwrap();
+    for &c in &[1usize, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 64] {
+        for &n in &[1usize, 2, 7, 16, 17, 33, 64] {
+            let cols = n / 2 + 2;
+            let (r0, r1) = (random(cols * c, (c * 100 + n) as u64), random(cols * c, (c * 100 + n) as u64 + 1));
+            let mut rng = SplitMix::new((c * 1000 + n) as u64);
+            let taps: Vec<Tap> = (0..n)
+                .map(|p| {
+                    let i0 = (rng.next_u64() % cols as u64) as usize;
+                    let i1 = (i0 + 1).min(cols - 1);
+                    let w = [0.0, 1.0, 0.25, 0.75, rng.uniform() as f32][p % 5];
+                    Tap { i0: i0 * c, i1: i1 * c, w }
+                })
+                .collect();
+            let o = random(n * c, (c * 100 + n) as u64 + 2);
+            for wy in [0.0f32, 0.25, 0.75, 1.0] {
+                let mut want = o.clone();
+                (oracle.bilinear_add)(&mut want, &r0, &r1, &taps, wy);
+                for isa in Isa::available() {
+                    let mut got = o.clone();
+                    ((isa.kernels().unwrap()).bilinear_add)(&mut got, &r0, &r1, &taps, wy);
+                    assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{isa:?} c {c} n {n} wy {wy}");
+                }
+            }
+        }
+    }
+}
+
 /// The refinement's argmax, hand-derived: a query descriptor (1, 0, 0) against a 3×3 target
 /// whose centre is the same feature (dot 1, max-norm score 1 / max(1, 1) = 1), with a pixel
 /// larger and off its direction, (2, 2, 0) (dot 2, 2 / 2.83 = 0.71), one weaker along it,

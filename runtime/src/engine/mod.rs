@@ -563,7 +563,7 @@ impl<E: Elem> Engine<E> {
     }
 
     /// Runs a CNN on `ws.img`; the last stage's output ends in `ws.cnn[0]`. With an FPN,
-    /// every stage's lateral is added, upsampled (nearest), into `fpn`. A first plain
+    /// every stage's lateral is added, upsampled (the spec's mode), into `fpn`. A first plain
     /// convolution reads the f32 image itself (its few channels would make widening
     /// patch by patch costly); otherwise the image is stored as `E` first.
     #[allow(clippy::type_complexity)]

@@ -7,7 +7,7 @@
 use super::pack::{Conv, Linear, NormW, SLinear};
 use super::threads::{PerThread, SyncPtr, Threads};
 use crate::kernels::elem::{read, view_as, Elem};
-use crate::kernels::{elementwise::exp_f32, pack_b_transposed, packed_len, Buf, Gemm, Kernels, Panels};
+use crate::kernels::{elementwise::{exp_f32, Tap}, pack_b_transposed, packed_len, Buf, Gemm, Kernels, Panels};
 use sam_spec::Upsample;
 
 /// Per-thread f32 staging for the ops that read or write half buffers.
@@ -604,7 +604,8 @@ pub fn up_stage(c: usize) -> usize {
 #[inline]
 pub fn bilinear_taps(o: usize, s: usize, n: usize) -> (usize, usize, f32) {
     let src = ((o as f64 + 0.5) / s as f64 - 0.5).max(0.0);
-    let i0 = (src.floor() as usize).min(n - 1);
+    // src ≥ 0: truncation is the floor (and no libm call per pixel).
+    let i0 = (src as usize).min(n - 1);
     (i0, (i0 + 1).min(n - 1), (src - i0 as f64) as f32)
 }
 
@@ -651,8 +652,8 @@ pub fn add_upsampled<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: us
     });
 }
 
-/// [`add_upsampled`]'s bilinear path: per output pixel, the horizontal blend of each of
-/// its two source rows, then the vertical blend of the two (the reference's order).
+/// [`add_upsampled`]'s bilinear path, a chunk of an output row at a time
+/// ([`Kernels::bilinear_add`]); f32 rows in place, half ones widened in the staging.
 #[allow(clippy::too_many_arguments)]
 fn add_bilinear<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, w: usize, c: usize, src: &[E], s: usize, stage: &Stage) {
     let dp = SyncPtr::new(dst);
@@ -664,26 +665,28 @@ fn add_bilinear<E: Elem>(kern: &Kernels, th: &Threads, dst: &mut [E], h: usize, 
         let buf = unsafe { stage.get(slot) };
         let (a, rest) = buf.split_at_mut(UP_PIX * c);
         let (b0, b1) = rest.split_at_mut((UP_PIX / 2 + 2) * c);
+        let mut taps = [Tap::default(); UP_PIX];
         for x0 in (0..w).step_by(UP_PIX) {
             let x1 = (x0 + UP_PIX).min(w);
             // The source columns the chunk's taps reach (s ≥ 2: at most UP_PIX/2 + 2).
             let (s0, s1) = (bilinear_taps(x0, s, ws).0, bilinear_taps(x1 - 1, s, ws).1 + 1);
-            let a = &mut a[..(x1 - x0) * c];
-            E::load(kern, &row[x0 * c..x1 * c], a);
+            let taps = &mut taps[..x1 - x0];
+            for (t, x) in taps.iter_mut().zip(x0..x1) {
+                let (i0, i1, wx) = bilinear_taps(x, s, ws);
+                *t = Tap { i0: (i0 - s0) * c, i1: (i1 - s0) * c, w: wx };
+            }
             let r0 = read(kern, &src[(y0 * ws + s0) * c..(y0 * ws + s1) * c], b0);
             let r1 = read(kern, &src[(y1 * ws + s0) * c..(y1 * ws + s1) * c], b1);
-            for x in x0..x1 {
-                let (i0, i1, wx) = bilinear_taps(x, s, ws);
-                let (i0, i1) = ((i0 - s0) * c, (i1 - s0) * c);
-                let o = &mut a[(x - x0) * c..(x - x0 + 1) * c];
-                let (p, q, u, v) = (&r0[i0..i0 + c], &r0[i1..i1 + c], &r1[i0..i0 + c], &r1[i1..i1 + c]);
-                for j in 0..c {
-                    let top = p[j] * (1.0 - wx) + q[j] * wx;
-                    let bot = u[j] * (1.0 - wx) + v[j] * wx;
-                    o[j] += top * (1.0 - wy) + bot * wy;
+            let out = &mut row[x0 * c..x1 * c];
+            match E::as_f32_mut(out) {
+                Some(o) => (kern.bilinear_add)(o, r0, r1, taps, wy),
+                None => {
+                    let a = &mut a[..(x1 - x0) * c];
+                    E::load(kern, out, a);
+                    (kern.bilinear_add)(a, r0, r1, taps, wy);
+                    E::store(kern, a, out);
                 }
             }
-            E::store(kern, a, &mut row[x0 * c..x1 * c]);
         }
     });
 }

@@ -283,6 +283,39 @@ macro_rules! per_isa {
 per_isa!(gelu: fn(x: &mut [f32]); gelu_f32__scalar, gelu_f32__avx2, gelu_f32__avx512);
 per_isa!(layer_norm: fn(x: &mut [f32], w: &[f32], b: &[f32], eps: f32); layer_norm_f32__scalar, layer_norm_f32__avx2, layer_norm_f32__avx512);
 
+/// One output pixel's bilinear taps in a chunk of the FPN's upsample: the offsets (in
+/// floats) of its two source columns within the chunk's source row pieces, and the second
+/// column's weight.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Tap {
+    pub i0: usize,
+    pub i1: usize,
+    pub w: f32,
+}
+
+/// The FPN's bilinear upsample + add on a chunk of one output row, `c = o.len() /
+/// taps.len()` channels a pixel: `o += (1 - wy)·top + wy·bot`, `top` and `bot` the
+/// horizontal blends of source row pieces `r0` and `r1` at each pixel's taps (the
+/// reference's order: horizontal, then vertical).
+fn bilinear_add(o: &mut [f32], r0: &[f32], r1: &[f32], taps: &[Tap], wy: f32) {
+    let Some(c) = o.len().checked_div(taps.len()) else { return };
+    let wy0 = 1.0 - wy;
+    for (o, t) in o.chunks_exact_mut(c).zip(taps) {
+        let (wx0, wx1) = (1.0 - t.w, t.w);
+        let (p, q, u, v) = (&r0[t.i0..t.i0 + c], &r0[t.i1..t.i1 + c], &r1[t.i0..t.i0 + c], &r1[t.i1..t.i1 + c]);
+        for ((((o, p), q), u), v) in o.iter_mut().zip(p).zip(q).zip(u).zip(v) {
+            let top = p * wx0 + q * wx1;
+            let bot = u * wx0 + v * wx1;
+            *o += top * wy0 + bot * wy;
+        }
+    }
+}
+
+/// [`bilinear_add`]'s signature, a [`super::Kernels`] entry.
+pub type BilinearAddFn = fn(&mut [f32], &[f32], &[f32], &[Tap], f32);
+
+per_isa!(bilinear_add: fn(o: &mut [f32], r0: &[f32], r1: &[f32], taps: &[Tap], wy: f32); bilinear_add_f32__scalar, bilinear_add_f32__avx2, bilinear_add_f32__avx512);
+
 /// The refinement's window correlation, one window row: `out[p] = Σ_c d[c] · px[p·F + c]`
 /// for `F = d.len()` channels (pixel-major rows, as the NHWC features store them). The
 /// oracle's order: eight lane sums over the channels in blocks of eight (a multiply, then

@@ -73,6 +73,7 @@ impl Isa {
                 gelu: e::gelu_f32__scalar,
                 layer_norm: e::layer_norm_f32__scalar,
                 window_dots: e::window_dots_f32__scalar,
+                bilinear_add: e::bilinear_add_f32__scalar,
                 wino_input: winograd::wino_input__scalar::<f32>,
                 wino_output: winograd::wino_output__scalar::<f32>,
                 wino_input_h: winograd::wino_input__scalar::<f16>,
@@ -92,6 +93,7 @@ impl Isa {
                 gelu: e::gelu_f32__avx2,
                 layer_norm: e::layer_norm_f32__avx2,
                 window_dots: e::window_dots_f32__avx2,
+                bilinear_add: e::bilinear_add_f32__avx2,
                 wino_input: winograd::wino_input__avx2::<f32>,
                 wino_output: winograd::wino_output__avx2::<f32>,
                 wino_input_h: winograd::wino_input__avx2::<f16>,
@@ -111,6 +113,7 @@ impl Isa {
                 gelu: e::gelu_f32__avx512,
                 layer_norm: e::layer_norm_f32__avx512,
                 window_dots: e::window_dots_f32__avx512,
+                bilinear_add: e::bilinear_add_f32__avx512,
                 wino_input: winograd::wino_input__avx512::<f32>,
                 wino_output: winograd::wino_output__avx512::<f32>,
                 wino_input_h: winograd::wino_input__avx512::<f16>,
@@ -148,6 +151,8 @@ pub struct Kernels {
     pub layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
     /// The refinement window's correlation, one row: `out[p] = <d, px[p·F..(p+1)·F]>`.
     pub window_dots: fn(&[f32], &[f32], &mut [f32]),
+    /// The FPN's bilinear upsample + add on a chunk of one output row (f32).
+    pub bilinear_add: elementwise::BilinearAddFn,
     /// f32 → half slice conversion (round to nearest even), the half variant's stores; its
     /// loads widen with `gemm.h2f`.
     pub f2h: elem::F2H,
