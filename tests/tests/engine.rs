@@ -105,18 +105,36 @@ fn ablation_variants_match_the_reference() {
     }
 }
 
+/// sam-tiny with its own refinement CNN: `(kind, channels, stride)` per stage.
+fn own_refinement_cnn(stages: &[(&str, usize, usize)]) -> Spec {
+    let mut toml = include_str!("../../model-spec/specs/sam-tiny.toml").to_string() + "\n[refinement.cnn]\nlast_relu = false\n";
+    for (kind, channels, stride) in stages {
+        let extra = if *kind == "conv" { "kernel = 3" } else { "blocks = 1" };
+        toml += &format!("\n[[refinement.cnn.stages]]\nkind = \"{kind}\"\nchannels = {channels}\n{extra}\nstride = {stride}\n");
+    }
+    let mut spec = Spec::from_toml_str(&toml).unwrap();
+    assert_eq!(spec.refinement_cnn().stages.len(), stages.len());
+    spec.input.longer_side = 128;
+    spec
+}
+
 #[test]
 fn an_own_refinement_cnn_without_a_full_resolution_stage_matches_the_reference() {
     // The FPN's finest sum at 1/2 (upsampled into the zeroed output), two stages summed at
     // 1/4, one at 1/8: every path of the coarse-to-fine merge, with either upsampling.
-    let toml = include_str!("../../model-spec/specs/sam-tiny.toml").to_string()
-        + "\n[refinement.cnn]\nlast_relu = false\n\n[[refinement.cnn.stages]]\nkind = \"conv\"\nchannels = 8\nkernel = 3\nstride = 2\n\n\
-           [[refinement.cnn.stages]]\nkind = \"residual\"\nchannels = 16\nblocks = 1\nstride = 2\n\n\
-           [[refinement.cnn.stages]]\nkind = \"residual\"\nchannels = 16\nblocks = 1\nstride = 1\n\n\
-           [[refinement.cnn.stages]]\nkind = \"residual\"\nchannels = 16\nblocks = 1\nstride = 2\n";
-    let mut spec = Spec::from_toml_str(&toml).unwrap();
-    assert_eq!(spec.refinement_cnn().stages.len(), 4);
-    spec.input.longer_side = 128;
+    let mut spec = own_refinement_cnn(&[("conv", 8, 2), ("residual", 16, 2), ("residual", 16, 1), ("residual", 16, 2)]);
+    for mode in [sam_spec::Upsample::Nearest, sam_spec::Upsample::Bilinear] {
+        spec.refinement.fpn_upsample = mode;
+        spec.validate().unwrap();
+        check_against_reference(&spec, 5, ("homography/boat/1.png", "homography/boat/2.png"), (300, 200, 256, 192));
+    }
+}
+
+#[test]
+fn an_own_refinement_cnn_with_two_full_resolution_stages_matches_the_reference() {
+    // Two laterals summed at full resolution (the second added to the first's), then the
+    // coarser sum upsampled into them; the shipped specs have one full-resolution stage.
+    let mut spec = own_refinement_cnn(&[("conv", 8, 1), ("residual", 8, 1), ("residual", 16, 2)]);
     for mode in [sam_spec::Upsample::Nearest, sam_spec::Upsample::Bilinear] {
         spec.refinement.fpn_upsample = mode;
         spec.validate().unwrap();

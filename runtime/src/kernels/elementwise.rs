@@ -296,7 +296,9 @@ pub struct Tap {
 /// The FPN's bilinear upsample + add on a chunk of one output row, `c = o.len() /
 /// taps.len()` channels a pixel: `o += (1 - wy)·top + wy·bot`, `top` and `bot` the
 /// horizontal blends of source row pieces `r0` and `r1` at each pixel's taps (the
-/// reference's order: horizontal, then vertical).
+/// reference's order: horizontal, then vertical). Inlined into each ISA's copy, which
+/// LLVM then vectorises (out of line it ran as SSE2 code).
+#[inline(always)]
 fn bilinear_add(o: &mut [f32], r0: &[f32], r1: &[f32], taps: &[Tap], wy: f32) {
     let Some(c) = o.len().checked_div(taps.len()) else { return };
     let wy0 = 1.0 - wy;
