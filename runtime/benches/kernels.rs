@@ -190,9 +190,11 @@ fn upsample(c: &mut Criterion) {
 }
 
 /// (layer, input H x W, cin, cout, kernel, stride)
-const CONV: [(&str, usize, usize, usize, usize, usize, usize); 4] = [
+const CONV: [(&str, usize, usize, usize, usize, usize, usize); 6] = [
     ("sam refinement stem 7x7 3->64 at 480x640", 480, 640, 3, 64, 7, 1),
     ("sam refinement layer1 3x3 s2 64->64 at 480x640", 480, 640, 64, 64, 3, 2),
+    ("sam-tiny refinement stem 7x7 1->16 at 480x640", 480, 640, 1, 16, 7, 1),
+    ("sam-tiny refinement layer1 3x3 s2 16->16 at 480x640", 480, 640, 16, 16, 3, 2),
     ("sam layer2 3x3 128->128 at 240x320 (Winograd)", 240, 320, 128, 128, 3, 1),
     ("sam-tiny layer2 3x3 32->32 at 120x160 (Winograd)", 120, 160, 32, 32, 3, 1),
 ];

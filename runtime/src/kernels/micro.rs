@@ -248,29 +248,34 @@ pub mod avx512 {
 
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize, const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
+    unsafe fn tile<const R: usize, const K: usize, const H: bool, const V: usize>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, cols: usize, acc: bool) {
         // K > 0 fixes the depth at compile time (the generated, specialised kernels); H:
-        // the panel holds half values, widened as they are loaded.
+        // the panel holds half values, widened as they are loaded. V: the panel's vectors
+        // computed, 1 where at most 16 columns are stored (the second's sums would be
+        // dropped; the first's are the same either way).
         let k = if K > 0 { K } else { k };
         let mut t = [[_mm512_setzero_ps(); 2]; R];
         if R == MR && !H {
-            let full = full_tile(groups, k, a, lda, gstride, p as *const f32);
+            let full = if V == 2 { full_tile(groups, k, a, lda, gstride, p as *const f32) } else { full_tile16(groups, k, a, lda, gstride, p as *const f32) };
             t.copy_from_slice(&full[..R]);
         } else {
             for g in 0..groups {
                 let (a, p) = (a.add(g * gstride), p.add(g * k * NR * if H { 2 } else { 4 }));
                 for kk in 0..k {
-                    let (b0, b1) = if H {
-                        let h = p as *const u16;
-                        (_mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR) as *const __m256i)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(kk * NR + 16) as *const __m256i)))
-                    } else {
-                        let f = p as *const f32;
-                        (_mm512_loadu_ps(f.add(kk * NR)), _mm512_loadu_ps(f.add(kk * NR + 16)))
+                    let load = |j: usize| {
+                        if H {
+                            _mm512_cvtph_ps(_mm256_loadu_si256((p as *const u16).add(kk * NR + j) as *const __m256i))
+                        } else {
+                            _mm512_loadu_ps((p as *const f32).add(kk * NR + j))
+                        }
                     };
+                    let (b0, b1) = (load(0), if V == 2 { load(16) } else { _mm512_setzero_ps() });
                     for (r, row) in t.iter_mut().enumerate() {
                         let av = _mm512_set1_ps(*a.add(r * lda + kk));
                         row[0] = _mm512_fmadd_ps(av, b0, row[0]);
-                        row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+                        if V == 2 {
+                            row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+                        }
                     }
                 }
             }
@@ -367,23 +372,95 @@ pub mod avx512 {
         [[c0, c1], [c2, c3], [c4, c5], [c6, c7], [c8, c9], [c10, c11], [c12, c13], [c14, c15], [c16, c17], [c18, c19], [c20, c21], [c22, c23]]
     }
 
+    /// [`step`] for the tile's first 16 columns only: the panel row's first vector, a
+    /// broadcast and one FMA per A row.
+    macro_rules! step16 {
+        ($u:literal) => {
+            concat!(
+                "vmovups {b0}, [{p} + 128*", $u, "]\n",
+                "vbroadcastss {t}, [{a0} + 4*", $u, "]\n", "vfmadd231ps {c0}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a0} + {l} + 4*", $u, "]\n", "vfmadd231ps {c1}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a0} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c2}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a3} + 4*", $u, "]\n", "vfmadd231ps {c3}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a3} + {l} + 4*", $u, "]\n", "vfmadd231ps {c4}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a3} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c5}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a6} + 4*", $u, "]\n", "vfmadd231ps {c6}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a6} + {l} + 4*", $u, "]\n", "vfmadd231ps {c7}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a6} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c8}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a9} + 4*", $u, "]\n", "vfmadd231ps {c9}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a9} + {l} + 4*", $u, "]\n", "vfmadd231ps {c10}, {t}, {b0}\n",
+                "vbroadcastss {t}, [{a9} + 2*{l} + 4*", $u, "]\n", "vfmadd231ps {c11}, {t}, {b0}\n",
+            )
+        };
+    }
+
+    /// [`full_tile`] for at most 16 columns (a 16-channel convolution): half the FMAs, the
+    /// same sums in the first 16 columns.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn full_tile16(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const f32) -> [[__m512; 2]; MR] {
+        let z = _mm512_setzero_ps();
+        let (mut c0, mut c1, mut c2, mut c3, mut c4, mut c5) = (z, z, z, z, z, z);
+        let (mut c6, mut c7, mut c8, mut c9, mut c10, mut c11) = (z, z, z, z, z, z);
+        for g in 0..groups {
+            let a0 = a.add(g * gstride);
+            let (a3, a6, a9) = (a0.add(3 * lda), a0.add(6 * lda), a0.add(9 * lda));
+            // SAFETY: as in `full_tile`.
+            std::arch::asm!(
+                "test {n4}, {n4}",
+                "jz 3f",
+                "2:",
+                step16!(0), step16!(1), step16!(2), step16!(3),
+                "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
+                "add {p}, 512",
+                "dec {n4}",
+                "jnz 2b",
+                "3:",
+                "test {n1}, {n1}",
+                "jz 5f",
+                "4:",
+                step16!(0),
+                "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
+                "add {p}, 128",
+                "dec {n1}",
+                "jnz 4b",
+                "5:",
+                a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _, a6 = inout(reg) a6 => _, a9 = inout(reg) a9 => _,
+                p = inout(reg) p.add(g * k * NR) => _, n4 = inout(reg) k / 4 => _, n1 = inout(reg) k % 4 => _, l = in(reg) lda * 4,
+                b0 = out(zmm_reg) _, t = out(zmm_reg) _,
+                c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
+                c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
+                c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
+                options(nostack, readonly),
+            );
+        }
+        [[c0, z], [c1, z], [c2, z], [c3, z], [c4, z], [c5, z], [c6, z], [c7, z], [c8, z], [c9, z], [c10, z], [c11, z]]
+    }
+
     entry_points!(dispatch);
 
     #[allow(clippy::too_many_arguments)]
     unsafe fn dispatch<const K: usize, const H: bool>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+        if cols <= 16 {
+            return rows_of::<K, H, 1>(groups, k, a, lda, gstride, p, c, ldc, rows, cols, acc);
+        }
+        rows_of::<K, H, 2>(groups, k, a, lda, gstride, p, c, ldc, rows, cols, acc)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn rows_of<const K: usize, const H: bool, const V: usize>(groups: usize, k: usize, a: *const f32, lda: usize, gstride: usize, p: *const u8, c: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
         match rows {
-            12 => tile::<12, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            11 => tile::<11, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            10 => tile::<10, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            9 => tile::<9, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            8 => tile::<8, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            7 => tile::<7, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            6 => tile::<6, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            5 => tile::<5, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            4 => tile::<4, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            3 => tile::<3, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            2 => tile::<2, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
-            1 => tile::<1, K, H>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            12 => tile::<12, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            11 => tile::<11, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            10 => tile::<10, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            9 => tile::<9, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            8 => tile::<8, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            7 => tile::<7, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            6 => tile::<6, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            5 => tile::<5, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            4 => tile::<4, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            3 => tile::<3, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            2 => tile::<2, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
+            1 => tile::<1, K, H, V>(groups, k, a, lda, gstride, p, c, ldc, cols, acc),
             _ => {}
         }
     }
