@@ -155,12 +155,16 @@ fn refine(c: &mut Criterion) {
     let coarse: Vec<[f32; 2]> = (0..n).map(|_| [(r.next_u64() % w as u64) as f32, (r.next_u64() % h as u64) as f32]).collect();
     let (mut out, mut scores, mut order) = (vec![[0f32; 2]; n], vec![0f32; n], Vec::new());
     let stage = PerThread::new(th.count(), || Buf::zeroed(16384));
-    g.throughput(Throughput::Elements((2 * n * win * win * f) as u64));
+    let mut inv = vec![0f32; w * h];
     for (name, isa) in [("engine", Isa::detect()), ("scalar", Isa::Scalar)] {
         let kern = isa.kernels().unwrap();
+        g.throughput(Throughput::Elements((2 * n * win * win * f) as u64));
         g.bench_function(BenchmarkId::new(name, "sam-tiny 1280 windows 27x27x32 on 800x640"), |b| {
             b.iter(|| ops::refine(&kern, &th, &src, &tgt, w, w, h, f, win, 0, &queries, &coarse, None, &mut out, &mut scores, &mut order, &stage))
         });
+        // The max-norm argmax's inverse norms of every target pixel, once per image.
+        g.throughput(Throughput::Bytes((w * h * f * 4) as u64));
+        g.bench_function(BenchmarkId::new(name, "sam-tiny inverse norms 800x640x32"), |b| b.iter(|| ops::inv_norms(&kern, &th, &tgt, f, &mut inv, &stage)));
     }
     g.finish();
 }

@@ -245,7 +245,8 @@ fn grouped_gemm_edge_shapes_on_every_isa() {
 
 /// The refinement window's correlation on edge shapes (one pixel, tails of the 8- and 16-pixel
 /// blocks, channels not a multiple of eight): every ISA bit-exact against the scalar oracle,
-/// and the oracle within rounding of a plain f64 dot product.
+/// and the oracle within rounding of a plain f64 dot product; the pixels' inverse norms
+/// (the max-norm argmax) on every ISA bit-exact against one-pixel correlations.
 #[test]
 fn window_dots_edge_shapes_on_every_isa() {
     let oracle = Isa::Scalar.kernels().unwrap();
@@ -260,10 +261,25 @@ fn window_dots_edge_shapes_on_every_isa() {
                 let scale: f64 = (0..f).map(|c| (d[c] as f64 * px[p * f + c] as f64).abs()).sum();
                 assert!((w as f64 - exact).abs() <= 1e-6 * scale.max(1e-30) * (f as f64), "f {f} n {n} pixel {p}: {w} vs {exact}");
             }
+            // The inverse norms of the same pixels: the oracle's one-pixel dot of each with
+            // itself, and within rounding of an f64 norm.
+            let inv_want: Vec<f32> = (0..n)
+                .map(|p| {
+                    let (x, mut sq) = (&px[p * f..(p + 1) * f], [0f32]);
+                    (oracle.window_dots)(x, x, &mut sq);
+                    let exact = 1.0 / x.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+                    let v = 1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE);
+                    assert!((v as f64 - exact).abs() <= 1e-6 * exact * f as f64, "f {f} pixel {p}: inverse norm {v} vs {exact}");
+                    v
+                })
+                .collect();
             for isa in Isa::available() {
+                let k = isa.kernels().unwrap();
                 let mut got = vec![0f32; n];
-                ((isa.kernels().unwrap()).window_dots)(&d, &px, &mut got);
+                (k.window_dots)(&d, &px, &mut got);
                 assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{isa:?} f {f} n {n}");
+                (k.inv_norms)(&px, &mut got);
+                assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), inv_want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{isa:?} inverse norms f {f} n {n}");
             }
         }
     }

@@ -755,8 +755,9 @@ pub fn top_cells_into(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut [us
 }
 
 /// Each pixel's inverse feature norm for the max-norm window argmax: `1 / max(|x|,
-/// MIN_POSITIVE)`, |x|² the window correlation's own dot of the pixel with itself (a
-/// one-pixel call is the oracle's order on every ISA: the same bits).
+/// MIN_POSITIVE)`, |x|² the window correlation's own dot of the pixel with itself
+/// ([`Kernels::inv_norms`]: the same bits on every ISA). `stage` holds `UP_PIX · f`
+/// floats a thread (half features are widened that many pixels at a time).
 pub fn inv_norms<E: Elem>(kern: &Kernels, th: &Threads, feats: &[E], f: usize, out: &mut [f32], stage: &Stage) {
     let n = out.len();
     let optr = SyncPtr::new(out);
@@ -765,17 +766,19 @@ pub fn inv_norms<E: Elem>(kern: &Kernels, th: &Threads, feats: &[E], f: usize, o
         let (p0, p1) = (task * per, ((task + 1) * per).min(n));
         // SAFETY: one task per slot at a time; the task owns out[p0..p1].
         let (buf, o) = unsafe { (stage.get(slot), optr.slice(p0, p1 - p0)) };
-        for (p, v) in (p0..p1).zip(o.iter_mut()) {
-            *v = inv_norm(kern, read(kern, &feats[p * f..(p + 1) * f], buf));
+        for (i, o) in o.chunks_mut(UP_PIX).enumerate() {
+            let q = p0 + i * UP_PIX;
+            (kern.inv_norms)(read(kern, &feats[q * f..(q + o.len()) * f], buf), o);
         }
     });
 }
 
+/// [`inv_norms`] of one pixel.
 #[inline]
 fn inv_norm(kern: &Kernels, x: &[f32]) -> f32 {
-    let mut sq = [0f32];
-    (kern.window_dots)(x, x, &mut sq);
-    1.0 / sq[0].sqrt().max(f32::MIN_POSITIVE)
+    let mut v = [0f32];
+    (kern.inv_norms)(x, &mut v);
+    v[0]
 }
 
 /// Refinement: per query, the source FPN descriptor at the query pixel against the target

@@ -348,6 +348,19 @@ pub(crate) fn window_dots_f32__scalar(d: &[f32], px: &[f32], out: &mut [f32]) {
     }
 }
 
+/// Each pixel's inverse norm for the max-norm window argmax, `out[p] = 1 / max(|x_p|,
+/// MIN_POSITIVE)` for the `px.len() / out.len()` channels of pixel `p`: |x|² in
+/// [`window_dots`]' oracle order (the same bits as a one-pixel call of it).
+#[inline(always)]
+fn inv_norms(px: &[f32], out: &mut [f32]) {
+    let Some(f) = px.len().checked_div(out.len()) else { return };
+    for (o, x) in out.iter_mut().zip(px.chunks_exact(f)) {
+        *o = 1.0 / dot8(x, x).sqrt().max(f32::MIN_POSITIVE);
+    }
+}
+
+per_isa!(inv_norms: fn(px: &[f32], out: &mut [f32]); inv_norms_f32__scalar, inv_norms_f32__avx2, inv_norms_f32__avx512);
+
 /// An 8×8 transpose of eight registers' 8-float groups, written once for the 256- and
 /// 512-bit forms: within each 128-bit lane unpack pairs, then shuffle quads; the cross-lane
 /// step (`|a, b| ...` for the low and the high halves) is each ISA's own. Element `l` of

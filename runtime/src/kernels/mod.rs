@@ -74,6 +74,7 @@ impl Isa {
                 layer_norm: e::layer_norm_f32__scalar,
                 window_dots: e::window_dots_f32__scalar,
                 bilinear_add: e::bilinear_add_f32__scalar,
+                inv_norms: e::inv_norms_f32__scalar,
                 wino_input: winograd::wino_input__scalar::<f32>,
                 wino_output: winograd::wino_output__scalar::<f32>,
                 wino_input_h: winograd::wino_input__scalar::<f16>,
@@ -94,6 +95,7 @@ impl Isa {
                 layer_norm: e::layer_norm_f32__avx2,
                 window_dots: e::window_dots_f32__avx2,
                 bilinear_add: e::bilinear_add_f32__avx2,
+                inv_norms: e::inv_norms_f32__avx2,
                 wino_input: winograd::wino_input__avx2::<f32>,
                 wino_output: winograd::wino_output__avx2::<f32>,
                 wino_input_h: winograd::wino_input__avx2::<f16>,
@@ -114,6 +116,7 @@ impl Isa {
                 layer_norm: e::layer_norm_f32__avx512,
                 window_dots: e::window_dots_f32__avx512,
                 bilinear_add: e::bilinear_add_f32__avx512,
+                inv_norms: e::inv_norms_f32__avx512,
                 wino_input: winograd::wino_input__avx512::<f32>,
                 wino_output: winograd::wino_output__avx512::<f32>,
                 wino_input_h: winograd::wino_input__avx512::<f16>,
@@ -153,6 +156,8 @@ pub struct Kernels {
     pub window_dots: fn(&[f32], &[f32], &mut [f32]),
     /// The FPN's bilinear upsample + add on a chunk of one output row (f32).
     pub bilinear_add: elementwise::BilinearAddFn,
+    /// Each pixel's inverse feature norm (the max-norm window argmax), `window_dots`' bits.
+    pub inv_norms: fn(&[f32], &mut [f32]),
     /// f32 → half slice conversion (round to nearest even), the half variant's stores; its
     /// loads widen with `gemm.h2f`.
     pub f2h: elem::F2H,
