@@ -64,7 +64,9 @@ fn converters_are_bit_exact_with_the_software_conversion() {
 fn half_panel_gemm_equals_the_f32_gemm_on_the_widened_panel() {
     let mut rng = SplitMix::new(11);
     // Tails of every tile: 1×N, sizes not divisible by MR / NR, depths across KC.
-    let shapes = [(1usize, 1usize, 1usize), (1, 33, 5), (7, 31, 17), (8, 32, 32), (9, 33, 255), (13, 64, 256), (50, 70, 257), (96, 17, 600)];
+    // 12 rows (one AVX-512 tile, not widened first) with 16 and 33 columns reach the half
+    // panels' assembly tiles.
+    let shapes = [(1usize, 1usize, 1usize), (1, 33, 5), (7, 31, 17), (8, 32, 32), (9, 33, 255), (12, 16, 41), (12, 33, 64), (13, 64, 256), (50, 70, 257), (96, 17, 600)];
     for isa in Isa::available() {
         let kern = isa.kernels().unwrap();
         let nr = kern.gemm.nr;
@@ -81,6 +83,11 @@ fn half_panel_gemm_equals_the_f32_gemm_on_the_widened_panel() {
                 kern.gemm.run(m, &a, k, Panels::new(&ph, k, n, nr), &mut ch, n, acc);
                 kern.gemm.run(m, &a, k, Panels::new(&pf, k, n, nr), &mut cf, n, acc);
                 assert_eq!(ch, cf, "{isa:?} {m}x{n}x{k} acc {acc}");
+                // Grouped (a convolution's kernel rows, never widened first): one group of
+                // depth k, rows `k` apart.
+                kern.gemm.run_grouped(m, &a, k, 1, k, 0, Panels::new(&ph, k, n, nr), &mut ch, n, acc);
+                kern.gemm.run_grouped(m, &a, k, 1, k, 0, Panels::new(&pf, k, n, nr), &mut cf, n, acc);
+                assert_eq!(ch, cf, "{isa:?} grouped {m}x{n}x{k} acc {acc}");
             }
         }
     }
