@@ -323,6 +323,39 @@ pub mod avx512 {
         };
     }
 
+    /// A full tile's k loop in assembly, one `$step` a k step (unrolled by four, then the
+    /// rest one at a time) from row pointers `$a0..$a9` (rows 0, 3, 6, 9) and panel `$p`;
+    /// the tile's own operands (its accumulators, a second panel register) follow.
+    macro_rules! k_loop {
+        ($step:ident, $a0:expr, $a3:expr, $a6:expr, $a9:expr, $p:expr, $k:expr, $lda:expr, $($regs:tt)*) => {
+            std::arch::asm!(
+                "test {n4}, {n4}",
+                "jz 3f",
+                "2:",
+                $step!(0), $step!(1), $step!(2), $step!(3),
+                "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
+                "add {p}, 512",
+                "dec {n4}",
+                "jnz 2b",
+                "3:",
+                "test {n1}, {n1}",
+                "jz 5f",
+                "4:",
+                $step!(0),
+                "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
+                "add {p}, 128",
+                "dec {n1}",
+                "jnz 4b",
+                "5:",
+                a0 = inout(reg) $a0 => _, a3 = inout(reg) $a3 => _, a6 = inout(reg) $a6 => _, a9 = inout(reg) $a9 => _,
+                p = inout(reg) $p => _, n4 = inout(reg) $k / 4 => _, n1 = inout(reg) $k % 4 => _, l = in(reg) $lda * 4,
+                b0 = out(zmm_reg) _, t = out(zmm_reg) _,
+                $($regs)*
+                options(nostack, readonly),
+            )
+        };
+    }
+
     /// The full 12 × 32 tile on f32 panels with a run-time depth, in assembly: LLVM
     /// recomputes the twelve row addresses every k step (some 16 integer ops per 24 FMAs,
     /// competing for the FMA ports); here four row pointers, `lda` in a register and the
@@ -338,35 +371,14 @@ pub mod avx512 {
             let (a3, a6, a9) = (a0.add(3 * lda), a0.add(6 * lda), a0.add(9 * lda));
             // SAFETY: the caller's bounds cover rows a + r·lda, r < 12, k values each, and
             // k panel rows of 32 floats; only the named registers change.
-            std::arch::asm!(
-                "test {n4}, {n4}",
-                "jz 3f",
-                "2:",
-                step!(0), step!(1), step!(2), step!(3),
-                "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
-                "add {p}, 512",
-                "dec {n4}",
-                "jnz 2b",
-                "3:",
-                "test {n1}, {n1}",
-                "jz 5f",
-                "4:",
-                step!(0),
-                "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
-                "add {p}, 128",
-                "dec {n1}",
-                "jnz 4b",
-                "5:",
-                a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _, a6 = inout(reg) a6 => _, a9 = inout(reg) a9 => _,
-                p = inout(reg) p.add(g * k * NR) => _, n4 = inout(reg) k / 4 => _, n1 = inout(reg) k % 4 => _, l = in(reg) lda * 4,
-                b0 = out(zmm_reg) _, b1 = out(zmm_reg) _, t = out(zmm_reg) _,
+            k_loop!(step, a0, a3, a6, a9, p.add(g * k * NR), k, lda,
+                b1 = out(zmm_reg) _,
                 c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
                 c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
                 c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
                 c12 = inout(zmm_reg) c12, c13 = inout(zmm_reg) c13, c14 = inout(zmm_reg) c14, c15 = inout(zmm_reg) c15,
                 c16 = inout(zmm_reg) c16, c17 = inout(zmm_reg) c17, c18 = inout(zmm_reg) c18, c19 = inout(zmm_reg) c19,
                 c20 = inout(zmm_reg) c20, c21 = inout(zmm_reg) c21, c22 = inout(zmm_reg) c22, c23 = inout(zmm_reg) c23,
-                options(nostack, readonly),
             );
         }
         [[c0, c1], [c2, c3], [c4, c5], [c6, c7], [c8, c9], [c10, c11], [c12, c13], [c14, c15], [c16, c17], [c18, c19], [c20, c21], [c22, c23]]
@@ -405,32 +417,10 @@ pub mod avx512 {
             let a0 = a.add(g * gstride);
             let (a3, a6, a9) = (a0.add(3 * lda), a0.add(6 * lda), a0.add(9 * lda));
             // SAFETY: as in `full_tile`.
-            std::arch::asm!(
-                "test {n4}, {n4}",
-                "jz 3f",
-                "2:",
-                step16!(0), step16!(1), step16!(2), step16!(3),
-                "add {a0}, 16", "add {a3}, 16", "add {a6}, 16", "add {a9}, 16",
-                "add {p}, 512",
-                "dec {n4}",
-                "jnz 2b",
-                "3:",
-                "test {n1}, {n1}",
-                "jz 5f",
-                "4:",
-                step16!(0),
-                "add {a0}, 4", "add {a3}, 4", "add {a6}, 4", "add {a9}, 4",
-                "add {p}, 128",
-                "dec {n1}",
-                "jnz 4b",
-                "5:",
-                a0 = inout(reg) a0 => _, a3 = inout(reg) a3 => _, a6 = inout(reg) a6 => _, a9 = inout(reg) a9 => _,
-                p = inout(reg) p.add(g * k * NR) => _, n4 = inout(reg) k / 4 => _, n1 = inout(reg) k % 4 => _, l = in(reg) lda * 4,
-                b0 = out(zmm_reg) _, t = out(zmm_reg) _,
+            k_loop!(step16, a0, a3, a6, a9, p.add(g * k * NR), k, lda,
                 c0 = inout(zmm_reg) c0, c1 = inout(zmm_reg) c1, c2 = inout(zmm_reg) c2, c3 = inout(zmm_reg) c3,
                 c4 = inout(zmm_reg) c4, c5 = inout(zmm_reg) c5, c6 = inout(zmm_reg) c6, c7 = inout(zmm_reg) c7,
                 c8 = inout(zmm_reg) c8, c9 = inout(zmm_reg) c9, c10 = inout(zmm_reg) c10, c11 = inout(zmm_reg) c11,
-                options(nostack, readonly),
             );
         }
         [[c0, z], [c1, z], [c2, z], [c3, z], [c4, z], [c5, z], [c6, z], [c7, z], [c8, z], [c9, z], [c10, z], [c11, z]]
