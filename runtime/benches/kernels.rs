@@ -137,6 +137,26 @@ fn correlation(c: &mut Criterion) {
         let (qt, ht) = (Tensor::from_slice(&q, (lq, d), &Device::Cpu).unwrap(), Tensor::from_slice(&h, (t, d), &Device::Cpu).unwrap());
         g.bench_function(BenchmarkId::new("candle", name), |b| b.iter(|| qt.matmul(&ht.t().unwrap()).unwrap().argmax(D::Minus1).unwrap()));
     }
+    // The refinement candidates' scan (`ops::top_cells_into`, one thread) over one batch's
+    // maps at sam-tiny's grid of an 800x640 image: smooth, as maps of dot products are,
+    // rising along the scan on a random slope, each with one peak.
+    let (lq, gh, gw) = (256usize, 64usize, 80usize);
+    let mut r = SplitMix::new(8);
+    let maps: Vec<f32> = (0..lq)
+        .flat_map(|_| {
+            let (a, b, s) = (r.normal() as f32, r.normal() as f32, r.normal() as f32 * 0.05);
+            let (pr, pc) = ((r.next_u64() % gh as u64) as f32, (r.next_u64() % gw as u64) as f32);
+            (0..gh * gw).map(move |i| {
+                let (y, x) = ((i / gw) as f32, (i % gw) as f32);
+                (y * 0.3 + a).sin() + (x * 0.2 + b).cos() + s * y + 4.0 * (-((y - pr).powi(2) + (x - pc).powi(2)) / 8.0).exp()
+            })
+        })
+        .collect();
+    let mut cells = vec![0usize; 5];
+    g.throughput(Throughput::Elements((lq * gh * gw) as u64));
+    g.bench_function(BenchmarkId::new("top cells", "sam-tiny 256 maps 64x80, 5 candidates"), |b| {
+        b.iter(|| maps.chunks(gh * gw).map(|m| ops::top_cells_into(m, gh, gw, 5, &mut cells) + cells[4]).sum::<usize>())
+    });
     g.finish();
 }
 

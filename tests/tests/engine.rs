@@ -229,12 +229,17 @@ fn top_cells_take_the_best_cells_none_beside_another() {
     let mut all = Vec::new();
     sam_runtime::engine::ops::top_cells(&map, 4, 5, 7, &mut all);
     assert!(all.len() < 7 && all.len() >= 4, "{all:?}");
+    // NaN cells are never taken.
+    let mut none = Vec::new();
+    sam_runtime::engine::ops::top_cells(&[f32::NAN; 40], 5, 8, 3, &mut none);
+    assert!(none.is_empty(), "{none:?}");
+    // A map shorter than its grid: only its cells.
+    let mut short = Vec::new();
+    sam_runtime::engine::ops::top_cells(&[1.0, 3.0, 2.0], 2, 40_000, 2, &mut short);
+    assert_eq!(short, vec![1], "(0, 1) is beside the others");
     // Against a plain greedy over the fully sorted map, on random maps with ties.
-    let mut rng = sam_runtime::weights::SplitMix::new(3);
-    for trial in 0..200 {
-        let (gh, gw, k) = (1 + trial % 9, 1 + trial % 13, 1 + trial % 7);
-        let m: Vec<f32> = (0..gh * gw).map(|_| (rng.next_u64() % 6) as f32).collect();
-        let mut order: Vec<usize> = (0..gh * gw).collect();
+    let greedy = |m: &[f32], gh: usize, gw: usize, k: usize| {
+        let mut order: Vec<usize> = (0..gh * gw).filter(|&c| !m[c].is_nan()).collect();
         order.sort_by(|&a, &b| m[b].total_cmp(&m[a]));
         let mut want: Vec<usize> = Vec::new();
         for c in order {
@@ -242,9 +247,37 @@ fn top_cells_take_the_best_cells_none_beside_another() {
                 want.push(c);
             }
         }
+        want
+    };
+    let mut rng = sam_runtime::weights::SplitMix::new(3);
+    for trial in 0..200 {
+        let (gh, gw, k) = (1 + trial % 9, 1 + trial % 13, 1 + trial % 7);
+        let m: Vec<f32> = (0..gh * gw).map(|_| (rng.next_u64() % 6) as f32).collect();
+        let want = greedy(&m, gh, gw, k);
         let mut got = Vec::new();
         sam_runtime::engine::ops::top_cells(&m, gh, gw, k, &mut got);
         assert_eq!(got, want, "{gh}x{gw}, k {k}");
+    }
+    // Maps large enough for the scan to skip blocks (tails not a multiple of the block,
+    // ties, a map rising along the scan, a peak in the tail, -inf or NaN cells), against the
+    // same plain greedy (which passes NaN over).
+    for trial in 0..150 {
+        let (gh, gw) = [(60, 80), (64, 80), (7, 301), (33, 17), (1, 1000), (17, 1)][trial % 6];
+        let k = 1 + trial % 7;
+        let m: Vec<f32> = (0..gh * gw)
+            .map(|i| match trial % 4 {
+                0 => (rng.next_u64() % 5) as f32,
+                1 => i as f32 * 1e-3 + (rng.next_u64() % 1000) as f32 * 1e-4,
+                // -inf or NaN: a third of the cells, or all but one in 500 (picks among -inf,
+                // or fewer than k).
+                2 if if trial % 3 == 2 { i % 500 != 7 } else { rng.next_u64() % 3 == 0 } => [f32::NEG_INFINITY, f32::NAN][trial % 5 / 4],
+                _ => (rng.next_u64() % 100_000) as f32 * 1e-3 - 50.0 + if i + 3 == gh * gw { 1e3 } else { 0.0 },
+            })
+            .collect();
+        let want = greedy(&m, gh, gw, k);
+        let mut got = Vec::new();
+        sam_runtime::engine::ops::top_cells(&m, gh, gw, k, &mut got);
+        assert_eq!(got, want, "{gh}x{gw}, k {k}, trial {trial}");
     }
 }
 

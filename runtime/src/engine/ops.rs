@@ -709,9 +709,8 @@ pub fn window_centre(coarse: [f32; 2], w: usize, h: usize, r: usize, snap: usize
 }
 
 /// The `k` best cells of a correspondence map over a `gh × gw` grid, greedily: each the
-/// highest not in or beside (3×3) one taken before, first on ties; appended to `out`
-/// (fewer when the grid runs out). One pass keeps the best `9(k-1)+1` cells, which hold
-/// every greedy pick: each pick takes or suppresses at most nine cells.
+/// highest not in or beside (3×3) one taken before, first on ties (a NaN cell is never
+/// taken); appended to `out` (fewer when the grid runs out).
 pub fn top_cells(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut Vec<usize>) {
     let start = out.len();
     out.resize(start + k, 0);
@@ -720,38 +719,126 @@ pub fn top_cells(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut Vec<usiz
 }
 
 /// [`top_cells`] into `out[..k]`, returning how many it found (k on a grid of at least
-/// 9(k - 1) + 1 cells, which the spec ensures): no allocation, so that queries run in
-/// parallel.
+/// 9(k - 1) + 1 cells, which the spec ensures; at most [`MAX_PICKS`]): no allocation, so
+/// that queries run in parallel.
 pub fn top_cells_into(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut [usize]) -> usize {
-    const KEEP: usize = 64;
-    let keep = (9 * k.saturating_sub(1) + 1).min(KEEP);
-    // Best first; on equal scores the lower index first (it was seen first).
-    let mut best = [(0f32, 0usize); KEEP];
-    let mut n = 0;
-    for (cell, &v) in map.iter().enumerate().take(gh * gw) {
-        if n == keep && v <= best[n - 1].0 {
-            continue;
-        }
-        let mut i = n.min(keep - 1);
-        while i > 0 && best[i - 1].0 < v {
-            best[i] = best[i - 1];
-            i -= 1;
-        }
-        best[i] = (v, cell);
-        n = (n + 1).min(keep);
+    // Each block's largest cell not taken or beside a pick: a pick is the first block's
+    // with the largest, then the first cell in it with that value, and only the blocks
+    // beside it change. One vector pass over the map and a scan of the blocks a pick,
+    // where keeping the 9(k - 1) + 1 best cells in order spent most of its time inserting
+    // (a map rising along the scan inserts often).
+    const MAX_BLOCKS: usize = 1024;
+    let map = &map[..(gh * gw).min(map.len())];
+    let k = k.min(out.len()).min(MAX_PICKS);
+    if map.is_empty() || k == 0 {
+        return 0;
     }
+    let bs = map.len().div_ceil(MAX_BLOCKS).next_multiple_of(32);
+    let nb = map.len().div_ceil(bs);
+    // NaN: nothing left to take in the block.
+    let mut bmax = [f32::NAN; MAX_BLOCKS];
+    for (m, blk) in bmax.iter_mut().zip(map.chunks(bs)) {
+        *m = block_max(blk);
+    }
+    // The picks' rows and columns, so that no cell needs a division.
+    let mut picks = [(0usize, 0usize); MAX_PICKS];
     let mut found = 0;
-    for &(_, cell) in &best[..n] {
-        if found == k.min(out.len()) {
-            break;
+    while found < k {
+        let (mut b, mut bv) = (usize::MAX, f32::NEG_INFINITY);
+        for (i, &v) in bmax[..nb].iter().enumerate() {
+            if v > bv {
+                (b, bv) = (i, v);
+            }
         }
-        let (r, c) = (cell / gw, cell % gw);
-        if !out[..found].iter().any(|&o| (o / gw).abs_diff(r) <= 1 && (o % gw).abs_diff(c) <= 1) {
-            out[found] = cell;
-            found += 1;
+        if b == usize::MAX {
+            // Only -inf left, if any.
+            match bmax[..nb].iter().position(|&v| v == f32::NEG_INFINITY) {
+                Some(i) => b = i,
+                None => break,
+            }
+        }
+        let v = bmax[b];
+        let Some(cell) = Cells::of(b * bs, map.len().min((b + 1) * bs), gw).find(|&(i, r, c)| map[i] == v && !beside(&picks[..found], r, c)) else {
+            // Only NaN cells were left (block_max passes them over as -inf).
+            bmax[b] = f32::NAN;
+            continue;
+        };
+        let (cell, r, c) = cell;
+        (out[found], picks[found]) = (cell, (r, c));
+        found += 1;
+        for r in r.saturating_sub(1)..=(r + 1).min(gh - 1) {
+            let (c0, c1) = (r * gw + c.saturating_sub(1), r * gw + (c + 1).min(gw - 1));
+            for b in c0 / bs..=(c1 / bs).min(nb - 1) {
+                let mut m = f32::NAN;
+                for (i, r, c) in Cells::of(b * bs, map.len().min((b + 1) * bs), gw) {
+                    let x = map[i];
+                    if (m.is_nan() || x > m) && !beside(&picks[..found], r, c) {
+                        m = x;
+                    }
+                }
+                bmax[b] = m;
+            }
         }
     }
     found
+}
+
+/// The most cells [`top_cells_into`] takes from one map.
+pub const MAX_PICKS: usize = 64;
+
+/// Cells `lo..hi` of a grid `gw` wide, each with its row and column.
+struct Cells {
+    i: usize,
+    hi: usize,
+    r: usize,
+    c: usize,
+    gw: usize,
+}
+
+impl Cells {
+    fn of(lo: usize, hi: usize, gw: usize) -> Self {
+        Cells { i: lo, hi, r: lo / gw, c: lo % gw, gw }
+    }
+}
+
+impl Iterator for Cells {
+    type Item = (usize, usize, usize);
+    #[inline]
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.i >= self.hi {
+            return None;
+        }
+        let item = (self.i, self.r, self.c);
+        self.i += 1;
+        self.c += 1;
+        if self.c == self.gw {
+            (self.r, self.c) = (self.r + 1, 0);
+        }
+        Some(item)
+    }
+}
+
+/// Whether the cell at row `r`, column `c` is one of `picks` or beside one (3×3).
+#[inline]
+fn beside(picks: &[(usize, usize)], r: usize, c: usize) -> bool {
+    picks.iter().any(|&(pr, pc)| pr.abs_diff(r) <= 1 && pc.abs_diff(c) <= 1)
+}
+
+/// The largest of a block's cells; -inf where all are NaN or -inf.
+#[inline]
+fn block_max(blk: &[f32]) -> f32 {
+    // Eight lanes a step, which the compiler keeps in vectors.
+    let mut m = [f32::NEG_INFINITY; 8];
+    let chunks = blk.chunks_exact(8);
+    for &x in chunks.remainder() {
+        m[0] = if x > m[0] { x } else { m[0] };
+    }
+    for c in chunks {
+        for j in 0..8 {
+            m[j] = if c[j] > m[j] { c[j] } else { m[j] };
+        }
+    }
+    m.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a })
 }
 
 /// Each pixel's inverse feature norm for the max-norm window argmax: `1 / max(|x|,
