@@ -198,7 +198,7 @@ pub struct Workspace<E = f32> {
     fine_c: Vec<[f32; 2]>,
     fine_r: Vec<[f32; 2]>,
     fine_s: Vec<f32>,
-    fine_o: Vec<usize>,
+    fine_o: Vec<[usize; 3]>,
     /// Candidates in their ranked order, swapped into the output.
     ranked: Vec<Candidate>,
     /// Correspondence maps when re-ranking needs them and the caller asked for none.

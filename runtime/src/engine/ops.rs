@@ -893,7 +893,7 @@ pub fn refine<E: Elem>(
     inv: Option<&[f32]>,
     out: &mut [[f32; 2]],
     scores: &mut [f32],
-    order: &mut Vec<usize>,
+    order: &mut Vec<[usize; 3]>,
     stage: &Stage,
 ) {
     let optr = out.as_mut_ptr() as usize;
@@ -901,13 +901,14 @@ pub fn refine<E: Elem>(
     let r = (win / 2) as isize;
     // Windows in raster order of their centres, so that neighbours share the target rows
     // they read in cache (in the caller's order each window's rows came from memory:
-    // the loads were half the kernel's time). Each window's result is unchanged.
+    // the loads were half the kernel's time). Each window's result is unchanged. The
+    // centres are computed once, not in each of the sort's comparisons.
     order.clear();
-    order.extend(0..queries.len());
-    order.sort_unstable_by_key(|&i| {
+    order.extend((0..queries.len()).map(|i| {
         let [x, y] = window_centre(coarse[i], tw, thh, r as usize, snap);
-        (y, x, i)
-    });
+        [y, x, i]
+    }));
+    order.sort_unstable();
     let order = &order[..];
     let per = 32;
     th.run(queries.len().div_ceil(per), &|task, slot| {
@@ -919,10 +920,9 @@ pub fn refine<E: Elem>(
         // is small for them: it is sized for the other ops).
         let (dots, tb) = rest.split_at_mut(win.min(rest.len() / (f + 1)).max(1));
         let chunk = (tb.len() / f).min(dots.len()).max(1);
-        for &i in &order[i0..i1] {
+        for &[cy, cx, i] in &order[i0..i1] {
             let [qx, qy] = queries[i];
             let desc = read(kern, &src[(qy * sw + qx) * f..(qy * sw + qx + 1) * f], da);
-            let [cx, cy] = window_centre(coarse[i], tw, thh, r as usize, snap);
             // The target's inverse norms and the query's.
             let by_norm = inv.map(|v| (v, inv_norm(kern, desc)));
             // (rank, dot, pixel)
