@@ -233,6 +233,11 @@ fn top_cells_take_the_best_cells_none_beside_another() {
     let mut none = Vec::new();
     sam_runtime::engine::ops::top_cells(&[f32::NAN; 40], 5, 8, 3, &mut none);
     assert!(none.is_empty(), "{none:?}");
+    // A block of NaN before one of -inf: the -inf cell is taken.
+    let mut m = vec![f32::NAN; 32];
+    m.extend([f32::NEG_INFINITY; 8]);
+    sam_runtime::engine::ops::top_cells(&m, 5, 8, 1, &mut none);
+    assert_eq!(none, vec![32]);
     // A map shorter than its grid: only its cells.
     let mut short = Vec::new();
     sam_runtime::engine::ops::top_cells(&[1.0, 3.0, 2.0], 2, 40_000, 2, &mut short);
@@ -258,9 +263,9 @@ fn top_cells_take_the_best_cells_none_beside_another() {
         sam_runtime::engine::ops::top_cells(&m, gh, gw, k, &mut got);
         assert_eq!(got, want, "{gh}x{gw}, k {k}");
     }
-    // Maps large enough for the scan to skip blocks (tails not a multiple of the block,
-    // ties, a map rising along the scan, a peak in the tail, -inf or NaN cells), against the
-    // same plain greedy (which passes NaN over).
+    // Maps of many blocks (tails not a multiple of the block, ties, a map rising along the
+    // scan, a peak in the tail, -inf or NaN cells), against the same plain greedy (which
+    // passes NaN over).
     for trial in 0..150 {
         let (gh, gw) = [(60, 80), (64, 80), (7, 301), (33, 17), (1, 1000), (17, 1)][trial % 6];
         let k = 1 + trial % 7;
@@ -268,9 +273,12 @@ fn top_cells_take_the_best_cells_none_beside_another() {
             .map(|i| match trial % 4 {
                 0 => (rng.next_u64() % 5) as f32,
                 1 => i as f32 * 1e-3 + (rng.next_u64() % 1000) as f32 * 1e-4,
-                // -inf or NaN: a third of the cells, or all but one in 500 (picks among -inf,
-                // or fewer than k).
-                2 if if trial % 3 == 2 { i % 500 != 7 } else { rng.next_u64() % 3 == 0 } => [f32::NEG_INFINITY, f32::NAN][trial % 5 / 4],
+                2 => {
+                    // -inf or NaN: a third of the cells, or all but one in 500 (picks among
+                    // -inf, or fewer than k).
+                    let odd = if trial % 3 == 2 { i % 500 != 7 } else { rng.next_u64() % 3 == 0 };
+                    if odd { [f32::NEG_INFINITY, f32::NAN][trial % 5 / 4] } else { (rng.next_u64() % 1000) as f32 * 1e-2 }
+                }
                 _ => (rng.next_u64() % 100_000) as f32 * 1e-3 - 50.0 + if i + 3 == gh * gw { 1e3 } else { 0.0 },
             })
             .collect();

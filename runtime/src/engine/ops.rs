@@ -724,9 +724,9 @@ pub fn top_cells(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut Vec<usiz
 pub fn top_cells_into(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut [usize]) -> usize {
     // Each block's largest cell not taken or beside a pick: a pick is the first block's
     // with the largest, then the first cell in it with that value, and only the blocks
-    // beside it change. One vector pass over the map and a scan of the blocks a pick,
-    // where keeping the 9(k - 1) + 1 best cells in order spent most of its time inserting
-    // (a map rising along the scan inserts often).
+    // beside it change. One vector pass over the map, then a scan of the block maxima per
+    // pick: keeping the 9(k - 1) + 1 best cells in order, as before, spent most of its
+    // time inserting (a map rising along the scan inserts often).
     const MAX_BLOCKS: usize = 1024;
     let map = &map[..(gh * gw).min(map.len())];
     let k = k.min(out.len()).min(MAX_PICKS);
@@ -758,12 +758,11 @@ pub fn top_cells_into(map: &[f32], gh: usize, gw: usize, k: usize, out: &mut [us
             }
         }
         let v = bmax[b];
-        let Some(cell) = Cells::of(b * bs, map.len().min((b + 1) * bs), gw).find(|&(i, r, c)| map[i] == v && !beside(&picks[..found], r, c)) else {
+        let Some((cell, r, c)) = Cells::of(b * bs, map.len().min((b + 1) * bs), gw).find(|&(i, r, c)| map[i] == v && !beside(&picks[..found], r, c)) else {
             // Only NaN cells were left (block_max passes them over as -inf).
             bmax[b] = f32::NAN;
             continue;
         };
-        let (cell, r, c) = cell;
         (out[found], picks[found]) = (cell, (r, c));
         found += 1;
         for r in r.saturating_sub(1)..=(r + 1).min(gh - 1) {
