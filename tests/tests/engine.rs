@@ -234,10 +234,10 @@ fn top_cells_take_the_best_cells_none_beside_another() {
     sam_runtime::engine::ops::top_cells(&[f32::NAN; 40], 5, 8, 3, &mut none);
     assert!(none.is_empty(), "{none:?}");
     // A block of NaN before one of -inf: the -inf cell is taken.
-    let mut m = vec![f32::NAN; 32];
+    let (mut m, mut first) = (vec![f32::NAN; 32], Vec::new());
     m.extend([f32::NEG_INFINITY; 8]);
-    sam_runtime::engine::ops::top_cells(&m, 5, 8, 1, &mut none);
-    assert_eq!(none, vec![32]);
+    sam_runtime::engine::ops::top_cells(&m, 5, 8, 1, &mut first);
+    assert_eq!(first, vec![32]);
     // A map shorter than its grid: only its cells.
     let mut short = Vec::new();
     sam_runtime::engine::ops::top_cells(&[1.0, 3.0, 2.0], 2, 40_000, 2, &mut short);
@@ -263,12 +263,12 @@ fn top_cells_take_the_best_cells_none_beside_another() {
         sam_runtime::engine::ops::top_cells(&m, gh, gw, k, &mut got);
         assert_eq!(got, want, "{gh}x{gw}, k {k}");
     }
-    // Maps of many blocks (tails not a multiple of the block, ties, a map rising along the
-    // scan, a peak in the tail, -inf or NaN cells), against the same plain greedy (which
-    // passes NaN over).
+    // Maps of many blocks (tails not a multiple of the block, blocks of 64 cells on a grid of
+    // more than 32K, ties, a map rising along the scan, a peak in the tail, -inf or NaN
+    // cells), against the same plain greedy (which passes NaN over).
     for trial in 0..150 {
-        let (gh, gw) = [(60, 80), (64, 80), (7, 301), (33, 17), (1, 1000), (17, 1)][trial % 6];
-        let k = 1 + trial % 7;
+        let (gh, gw) = [(60, 80), (64, 80), (7, 301), (33, 17), (1, 1000), (17, 1), (181, 203)][trial % 7];
+        let k = 1 + trial / 7 % 7;
         let m: Vec<f32> = (0..gh * gw)
             .map(|i| match trial % 4 {
                 0 => (rng.next_u64() % 5) as f32,
