@@ -498,9 +498,9 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
 }
 
 /// A direct convolution's epilogue on its output rows (`bias.len()` channels each): `v + b`,
-/// then `+ r`, then ReLU, in one pass. The rows are read back from memory, so each pass
-/// counts: a pass for the bias and one for the ReLU made the stems 5-14% slower (sam and
-/// sam-tiny, measured interleaved in one process); 512-bit vectors gained nothing over SSE.
+/// then `+ r`, then ReLU, one loop a row. With a loop each for the bias and the ReLU, on rows
+/// of 16-64 channels, the stems ran 5-14% slower (sam and sam-tiny, measured interleaved in
+/// one process); 256- and 512-bit vectors gained nothing over SSE.
 fn epilogue(out: &mut [f32], bias: &[f32], res: Option<&[f32]>, relu: bool) {
     if bias.is_empty() {
         return;
