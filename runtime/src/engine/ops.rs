@@ -490,38 +490,11 @@ pub fn conv<W: Elem, X: Elem, Y: Elem>(
             }
             gemm_row.run_grouped(i1 - i0, &xf[base..], st * cin, groups, kg, w * cin, pan.rows(ky0 * kg, groups * kg), &mut out[i0 * cout..], cout, false);
         }
-        epilogue(out, &c.lin.bias, res, relu);
+        crate::kernels::elementwise::epilogue(out, &c.lin.bias, res, relu);
         if !Y::IS_F32 {
             Y::store(kern, &tile[..n * cout], yt);
         }
     });
-}
-
-/// A direct convolution's epilogue on its output rows (`bias.len()` channels each): `v + b`,
-/// then `+ r`, then ReLU, one loop a row. With a loop each for the bias and the ReLU, on rows
-/// of 16-64 channels, the stems ran 5-14% slower (sam and sam-tiny, measured interleaved in
-/// one process); 256- and 512-bit vectors gained nothing over SSE.
-fn epilogue(out: &mut [f32], bias: &[f32], res: Option<&[f32]>, relu: bool) {
-    if bias.is_empty() {
-        return;
-    }
-    let act = |v: f32| if relu { v.max(0.0) } else { v };
-    match res {
-        Some(r) => {
-            for (row, rr) in out.chunks_exact_mut(bias.len()).zip(r.chunks_exact(bias.len())) {
-                for ((v, &b), &x) in row.iter_mut().zip(bias).zip(rr) {
-                    *v = act(*v + b + x);
-                }
-            }
-        }
-        None => {
-            for row in out.chunks_exact_mut(bias.len()) {
-                for (v, &b) in row.iter_mut().zip(bias) {
-                    *v = act(*v + b);
-                }
-            }
-        }
-    }
 }
 
 /// Ask for every cache line of `x` in L2 (a hint: no effect on results).

@@ -283,6 +283,35 @@ macro_rules! per_isa {
 per_isa!(gelu: fn(x: &mut [f32]); gelu_f32__scalar, gelu_f32__avx2, gelu_f32__avx512);
 per_isa!(layer_norm: fn(x: &mut [f32], w: &[f32], b: &[f32], eps: f32); layer_norm_f32__scalar, layer_norm_f32__avx2, layer_norm_f32__avx512);
 
+/// A convolution's epilogue on its output rows (`bias.len()` channels each): `v + b`,
+/// then `+ r`, then ReLU, one loop a row. With a loop each for the bias and the ReLU, on rows
+/// of 16-64 channels, the stems ran 5-14% slower (sam and sam-tiny, measured interleaved in
+/// one process); 256- and 512-bit vectors gained nothing over SSE. The direct convolutions
+/// and the Winograd output transform share it.
+#[inline]
+pub(crate) fn epilogue(out: &mut [f32], bias: &[f32], res: Option<&[f32]>, relu: bool) {
+    if bias.is_empty() {
+        return;
+    }
+    let act = |v: f32| if relu { v.max(0.0) } else { v };
+    match res {
+        Some(r) => {
+            for (row, rr) in out.chunks_exact_mut(bias.len()).zip(r.chunks_exact(bias.len())) {
+                for ((v, &b), &x) in row.iter_mut().zip(bias).zip(rr) {
+                    *v = act(*v + b + x);
+                }
+            }
+        }
+        None => {
+            for row in out.chunks_exact_mut(bias.len()) {
+                for (v, &b) in row.iter_mut().zip(bias) {
+                    *v = act(*v + b);
+                }
+            }
+        }
+    }
+}
+
 /// One output pixel's bilinear taps in a chunk of the FPN's upsample: the offsets (in
 /// floats) of its two source columns within the chunk's source row pieces, and the second
 /// column's weight.

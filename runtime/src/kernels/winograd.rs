@@ -113,22 +113,8 @@ unsafe fn output_block<Y: Elem, const REG: usize>(k: &Kernels, m: &[f32], cout: 
         for r in 0..T.min(h - T * ty) {
             let px = (T * ty + r) * w + T * tx;
             let vals = &mut tile[T * r * cout..(T * r + cols) * cout];
-            for px_vals in vals.chunks_exact_mut(cout) {
-                for (v, b) in px_vals.iter_mut().zip(bias) {
-                    *v += b;
-                }
-            }
-            if let Some(rs) = residual {
-                let rs = super::elem::read(k, &rs[px * cout..(px + cols) * cout], res);
-                for (v, b) in vals.iter_mut().zip(rs) {
-                    *v += b;
-                }
-            }
-            if relu {
-                for v in vals.iter_mut() {
-                    *v = v.max(0.0);
-                }
-            }
+            let rs = residual.map(|rs| super::elem::read(k, &rs[px * cout..(px + cols) * cout], res));
+            super::elementwise::epilogue(vals, bias, rs, relu);
             Y::store(k, vals, y.slice(px * cout, cols * cout));
         }
     }
